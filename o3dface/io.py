@@ -1,0 +1,389 @@
+"""Reading and writing the project's files: images, features.json, cameras.json,
+landmarks.json and meshes with textures (DESIGN.md, "Data contracts").
+
+Every reader validates what it reads and raises `InputError` naming the file and
+what is wrong. Every writer writes atomically (a temporary file in the same folder,
+then a rename), so a killed run never leaves a half-written output.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, Mapping
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from .errors import ImageError, InputError, MeshError, OutputError, SchemaError
+from .labels import LABELS
+
+
+# ---------------------------------------------------------------- data types
+@dataclass(frozen=True)
+class Features:
+    """User clicks (S1): `points[label][view] = (x, y)` in pixels, image `size = (w, h)`."""
+    size: tuple[int, int]
+    points: dict[str, dict[str, np.ndarray]]
+
+    def views(self) -> list[str]:
+        return sorted({v for per_view in self.points.values() for v in per_view})
+
+
+@dataclass(frozen=True)
+class View:
+    """One calibrated view: x_cam = R @ X + t (OpenCV axes)."""
+    R: np.ndarray
+    t: np.ndarray
+
+    @property
+    def centre(self) -> np.ndarray:
+        return -self.R.T @ self.t
+
+
+@dataclass(frozen=True)
+class Cameras:
+    """A calibration: one intrinsic matrix `K` shared by all `views`, image `size = (w, h)`.
+    `extra` keeps the optional fields of an estimated calibration (method, residuals)."""
+    size: tuple[int, int]
+    K: np.ndarray
+    views: dict[str, View]
+    extra: dict = field(default_factory=dict)
+
+    def projection(self, view: str) -> np.ndarray:
+        """The 3x4 matrix P = K [R | t] of `view`."""
+        v = self.views[view]
+        return self.K @ np.hstack([v.R, v.t[:, None]])
+
+    def project(self, view: str, points: np.ndarray) -> np.ndarray:
+        """(n, 3) world points -> (n, 2) pixels in `view`."""
+        v = self.views[view]
+        cam = np.asarray(points, float) @ v.R.T + v.t
+        pix = cam @ self.K.T
+        return pix[:, :2] / pix[:, 2:3]
+
+
+@dataclass(frozen=True)
+class Landmarks:
+    """3D positions of the labels on a surface, `units` as in the file."""
+    points: dict[str, np.ndarray]
+    units: str = "scan"
+    head_height: float | None = None
+
+
+# ---------------------------------------------------------------- atomic output
+@contextlib.contextmanager
+def atomic_path(path: str | Path, protect: tuple[Path, ...] = ()) -> Iterator[Path]:
+    """Yield a temporary path beside `path`; on success rename it onto `path`.
+
+    `protect` lists inputs that must never be overwritten: naming one is an OutputError.
+    """
+    path = Path(path)
+    refuse_overwrite(path, protect)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, path)
+    finally:
+        tmp_path.unlink(missing_ok=True)
+
+
+def refuse_overwrite(path: str | Path, protect) -> None:
+    """Raise OutputError when `path` is one of the inputs in `protect`, or inside an input folder."""
+    target = Path(path).resolve()
+    for p in protect:
+        p = Path(p).resolve()
+        if target == p or (p.is_dir() and p in target.parents):
+            raise OutputError(f"{path}: refusing to write over the input {p}")
+
+
+def write_text(path: str | Path, text: str, protect=()) -> Path:
+    with atomic_path(path, protect) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
+def write_json(path: str | Path, doc: Mapping, protect=()) -> Path:
+    return write_text(path, json.dumps(doc, indent=1, allow_nan=False) + "\n", protect)
+
+
+# ---------------------------------------------------------------- images
+def read_image(path: str | Path) -> np.ndarray:
+    """An image file -> (h, w, 3) uint8 RGB."""
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError(path, "image file not found")
+    if path.stat().st_size == 0:
+        raise ImageError(path, "image file is empty (0 bytes)")
+    data = np.fromfile(path, dtype=np.uint8)
+    if _truncated_png(path, data):
+        raise ImageError(path, "PNG file is truncated")
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    if image is None:
+        raise ImageError(path, "not a decodable image (corrupt or unsupported format)")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def read_images(paths) -> dict[str, np.ndarray]:
+    """Several images of one camera -> {file name: (h, w, 3) uint8}; all must share one size."""
+    images = {Path(p).name: read_image(p) for p in paths}
+    if not images:
+        raise ImageError(None, "no images given")
+    first_name, first = next(iter(images.items()))
+    for name, image in images.items():
+        if image.shape != first.shape:
+            raise ImageError(
+                next(Path(p) for p in paths if Path(p).name == name),
+                f"image is {image.shape[1]}x{image.shape[0]}, but {first_name} is "
+                f"{first.shape[1]}x{first.shape[0]}: all views must have one size")
+    return images
+
+
+def write_image(path: str | Path, image: np.ndarray, protect=()) -> Path:
+    """(h, w, 3) RGB (uint8, or float in [0, 1]) -> a PNG/JPEG file, atomically."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8:
+        image = np.clip(np.rint(image * 255.0), 0, 255).astype(np.uint8)
+    if image.ndim == 3 and image.shape[2] >= 3:
+        image = cv2.cvtColor(image[..., :3], cv2.COLOR_RGB2BGR)
+    with atomic_path(path, protect) as tmp:
+        ok, buf = cv2.imencode(Path(path).suffix or ".png", image)
+        if not ok:
+            raise OutputError(f"{path}: cannot encode an image with this extension")
+        tmp.write_bytes(buf.tobytes())
+    return Path(path)
+
+
+def _truncated_png(path: Path, data: np.ndarray) -> bool:
+    """A PNG signature without the closing IEND chunk: OpenCV would decode it partly black."""
+    return bytes(data[:8]) == b"\x89PNG\r\n\x1a\n" and bytes(data[-12:]).find(b"IEND") < 0
+
+
+# ---------------------------------------------------------------- JSON documents
+def _load_json(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise SchemaError(path, "file not found")
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"), parse_constant=_reject_constant)
+    except UnicodeDecodeError:
+        raise SchemaError(path, "not UTF-8 text") from None
+    except json.JSONDecodeError as e:
+        raise SchemaError(path, f"not valid JSON ({e.msg} at line {e.lineno})") from None
+    except ValueError as e:
+        raise SchemaError(path, str(e)) from None
+    if not isinstance(doc, dict):
+        raise SchemaError(path, "expected a JSON object at the top level")
+    return doc
+
+
+def _reject_constant(name: str):
+    raise ValueError(f"{name} is not a number")
+
+
+def _number_array(path, where: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise SchemaError(path, f"{where}: expected numbers, got {value!r}") from None
+    if arr.shape != shape:
+        raise SchemaError(path, f"{where}: expected shape {list(shape)}, got {value!r}")
+    if not np.all(np.isfinite(arr)):
+        raise SchemaError(path, f"{where}: contains a non-finite number")
+    return arr
+
+
+def _image_size(path, doc) -> tuple[int, int]:
+    if "image_size" not in doc:
+        raise SchemaError(path, "missing 'image_size' [w, h]")
+    w, h = _number_array(path, "image_size", doc["image_size"], (2,))
+    if w < 1 or h < 1 or w != int(w) or h != int(h):
+        raise SchemaError(path, f"image_size must be two positive integers, got {doc['image_size']}")
+    return int(w), int(h)
+
+
+def read_features(path: str | Path, *, image_size: tuple[int, int] | None = None,
+                  views=None) -> Features:
+    """features.json -> Features. Checks labels, finiteness, that every click lies in
+    the image, and (when given) the image size and that each view is one of `views`."""
+    doc = _load_json(path)
+    size = _image_size(path, doc)
+    if image_size is not None and tuple(image_size) != size:
+        raise SchemaError(path, f"image_size {list(size)} does not match the images "
+                                f"({image_size[0]}x{image_size[1]})")
+    feats = doc.get("features")
+    if not isinstance(feats, dict) or not feats:
+        raise SchemaError(path, "missing or empty 'features' object")
+    known = set(views) if views is not None else None
+    points: dict[str, dict[str, np.ndarray]] = {}
+    for label, per_view in feats.items():
+        if label not in LABELS:
+            raise SchemaError(path, f"unknown label {label!r} (known: {', '.join(LABELS)})")
+        if not isinstance(per_view, dict):
+            raise SchemaError(path, f"features.{label}: expected an object view -> [x, y]")
+        points[label] = {}
+        for view, xy in per_view.items():
+            where = f"features.{label}.{view}"
+            if known is not None and view not in known:
+                raise SchemaError(path, f"{where}: no such image")
+            p = _number_array(path, where, xy, (2,))
+            if not (-0.5 <= p[0] <= size[0] - 0.5 and -0.5 <= p[1] <= size[1] - 0.5):
+                raise SchemaError(path, f"{where}: ({p[0]:g}, {p[1]:g}) lies outside the "
+                                        f"{size[0]}x{size[1]} image")
+            points[label][view] = p
+    return Features(size, points)
+
+
+def write_features(path: str | Path, features: Features, protect=()) -> Path:
+    doc = {"image_size": list(features.size),
+           "features": {label: {v: [float(x) for x in p] for v, p in sorted(per_view.items())}
+                        for label, per_view in features.points.items()}}
+    return write_json(path, doc, protect)
+
+
+def read_cameras(path: str | Path) -> Cameras:
+    """cameras.json -> Cameras. Checks shapes, finiteness, that R is a rotation and K upper triangular."""
+    doc = _load_json(path)
+    size = _image_size(path, doc)
+    if doc.get("convention", "opencv") != "opencv":
+        raise SchemaError(path, f"convention {doc['convention']!r} is not 'opencv'")
+    K = _number_array(path, "K", doc.get("K"), (3, 3))
+    if K[2, 2] == 0 or abs(K[1, 0]) + abs(K[2, 0]) + abs(K[2, 1]) > 1e-9 or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise SchemaError(path, "K must be upper triangular with positive focal lengths")
+    raw_views = doc.get("views")
+    if not isinstance(raw_views, dict) or not raw_views:
+        raise SchemaError(path, "missing or empty 'views' object")
+    views = {}
+    for name, pose in raw_views.items():
+        if not isinstance(pose, dict):
+            raise SchemaError(path, f"views.{name}: expected an object with R and t")
+        R = _number_array(path, f"views.{name}.R", pose.get("R"), (3, 3))
+        t = _number_array(path, f"views.{name}.t", pose.get("t"), (3,))
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
+            raise SchemaError(path, f"views.{name}.R is not a rotation matrix")
+        views[name] = View(R, t)
+    extra = {k: v for k, v in doc.items() if k not in ("image_size", "K", "views", "convention")}
+    return Cameras(size, K / K[2, 2], views, extra)
+
+
+def write_cameras(path: str | Path, cameras: Cameras, protect=()) -> Path:
+    doc = {"image_size": list(cameras.size), "K": cameras.K.tolist(),
+           "views": {n: {"R": v.R.tolist(), "t": v.t.tolist()} for n, v in sorted(cameras.views.items())},
+           "convention": "opencv", **cameras.extra}
+    return write_json(path, doc, protect)
+
+
+def read_landmarks(path: str | Path) -> Landmarks:
+    """landmarks.json -> Landmarks (3D label positions); labels must be known, values finite."""
+    doc = _load_json(path)
+    raw = doc.get("landmarks")
+    if not isinstance(raw, dict) or not raw:
+        raise SchemaError(path, "missing or empty 'landmarks' object")
+    points = {}
+    for label, xyz in raw.items():
+        if label not in LABELS:
+            raise SchemaError(path, f"unknown label {label!r} (known: {', '.join(LABELS)})")
+        points[label] = _number_array(path, f"landmarks.{label}", xyz, (3,))
+    height = doc.get("head_height")
+    if height is not None and not (isinstance(height, (int, float)) and math.isfinite(height) and height > 0):
+        raise SchemaError(path, f"head_height must be a positive number, got {height!r}")
+    return Landmarks(points, str(doc.get("units", "scan")), height)
+
+
+def write_landmarks(path: str | Path, landmarks: Landmarks, protect=()) -> Path:
+    doc = {"units": landmarks.units,
+           "landmarks": {k: [float(x) for x in v] for k, v in landmarks.points.items()}}
+    if landmarks.head_height is not None:
+        doc["head_height"] = float(landmarks.head_height)
+    return write_json(path, doc, protect)
+
+
+# ---------------------------------------------------------------- meshes
+MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf", ".off", ".stl")
+
+
+def read_mesh(path: str | Path, *, texture: str | Path | None = None) -> o3d.geometry.TriangleMesh:
+    """A mesh file -> TriangleMesh, validated: triangles present, vertices finite,
+    indices in range. `texture` binds an image to the mesh's UVs (a file whose
+    material names none, like the sample scan's)."""
+    path = Path(path)
+    if not path.is_file():
+        raise MeshError(path, "mesh file not found")
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise MeshError(path, f"unsupported mesh format {path.suffix!r} (use {', '.join(MESH_SUFFIXES)})")
+    if path.stat().st_size == 0:
+        raise MeshError(path, "mesh file is empty (0 bytes)")
+    mesh = o3d.io.read_triangle_mesh(str(path), enable_post_processing=False)
+    validate_mesh(mesh, path)
+    _drop_empty_textures(mesh)
+    if texture is not None:
+        image = read_image(texture)
+        if not mesh.has_triangle_uvs():
+            raise MeshError(path, f"has no UVs, so the texture {texture} cannot be bound")
+        mesh.textures = [o3d.geometry.Image(np.ascontiguousarray(image))]
+        mesh.triangle_material_ids = o3d.utility.IntVector(np.zeros(len(mesh.triangles), np.int32))
+    return mesh
+
+
+def validate_mesh(mesh: o3d.geometry.TriangleMesh, source) -> None:
+    """Raise MeshError (naming `source`) for an empty mesh, non-finite vertices or bad indices."""
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    if len(V) == 0:
+        raise MeshError(source, "mesh has no vertices (unreadable or empty file)")
+    if len(F) == 0:
+        raise MeshError(source, "mesh has no triangles")
+    if not np.all(np.isfinite(V)):
+        bad = int((~np.isfinite(V)).any(axis=1).sum())
+        raise MeshError(source, f"{bad} vertices have non-finite coordinates")
+    if F.min() < 0 or F.max() >= len(V):
+        raise MeshError(source, f"triangle indices out of range [0, {len(V) - 1}]")
+
+
+def _drop_empty_textures(mesh: o3d.geometry.TriangleMesh) -> None:
+    """Open3D's OBJ reader puts an empty texture first (material 0 = no map): drop it
+    and renumber the material ids, so `has_textures()` tells the truth."""
+    present = [not t.is_empty() for t in mesh.textures]
+    if not present or all(present):
+        return
+    keep = [i for i, full in enumerate(present) if full]
+    new_id = np.zeros(len(present), np.int32)
+    new_id[keep] = np.arange(len(keep))
+    ids = np.asarray(mesh.triangle_material_ids)
+    mesh.textures = [mesh.textures[i] for i in keep]
+    if len(ids):
+        mesh.triangle_material_ids = o3d.utility.IntVector(new_id[ids])
+
+
+def write_mesh(path: str | Path, mesh: o3d.geometry.TriangleMesh, protect=()) -> Path:
+    """Write a mesh atomically; OBJ writes its .mtl and texture PNG beside it."""
+    path = Path(path)
+    if path.suffix.lower() == ".obj":
+        return _write_obj(path, mesh, protect)
+    with atomic_path(path, protect) as tmp:
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False):
+            raise OutputError(f"{path}: the mesh could not be written")
+    return path
+
+
+def _write_obj(path: Path, mesh, protect) -> Path:
+    """OBJ + MTL + texture, each renamed into place; the OBJ last, so it never names a missing file."""
+    refuse_overwrite(path, protect)
+    with tempfile.TemporaryDirectory(dir=path.parent if path.parent.exists() else None) as tmpdir:
+        staged = Path(tmpdir) / path.name
+        if not o3d.io.write_triangle_mesh(str(staged), mesh, write_ascii=True):
+            raise OutputError(f"{path}: the mesh could not be written")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        companions = sorted(p for p in Path(tmpdir).iterdir() if p != staged)
+        for p in companions:
+            refuse_overwrite(path.parent / p.name, protect)
+            os.replace(p, path.parent / p.name)
+        os.replace(staged, path)
+    return path
