@@ -1,0 +1,229 @@
+"""Accuracy of a reconstructed head against a ground-truth scan (Section 4 of the paper).
+
+The model is aligned to the scan by a similarity from the labelled points, then a rigid
+ICP refinement on the face region. That refinement **flatters** the error: it removes
+whatever misplacement a global rigid motion can explain, so figures measured this way
+are the shape error alone, not the reconstruction's error in its own frame (for that,
+align by the cameras, as an independent check does).
+
+All figures are in normalised units: the scan is scaled so that the head height (top of
+the scan minus the chin's y, or `head_height` of a face mask) is 2, as in Table 1.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+
+from .errors import InputError
+from .transforms import Similarity, fit_similarity
+
+# Table 1's regions, as the pairs of labels whose joining lines carry their test points.
+_EYES = ("right_eye_outer", "right_eye_inner", "left_eye_inner", "left_eye_outer", "nose_bridge")
+_MOUTH = ("mouth_right", "mouth_left", "nose_tip", "chin")
+_CHEEKS = (("right_eye_outer", "mouth_right"), ("right_eye_inner", "mouth_right"),
+           ("right_eye_outer", "nose_tip"), ("left_eye_outer", "mouth_left"),
+           ("left_eye_inner", "mouth_left"), ("left_eye_outer", "nose_tip"))
+REGIONS = ("eyes", "mouth", "cheeks")
+
+
+@dataclass(frozen=True)
+class EvaluationParams:
+    """face_radius: the face region is the surface within face_radius x the outer-eye
+    distance of the point between nose tip and nose bridge, facing +z.
+    samples: surface samples per distance direction. refine: run the rigid ICP."""
+    face_radius: float = 1.1
+    samples: int = 200_000
+    refine: bool = True
+    icp_iterations: int = 50
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class DistanceStats:
+    """Unsigned surface distances, normalised units."""
+    rms: float
+    mean: float
+    median: float
+    p95: float
+    max: float
+    count: int
+
+    @staticmethod
+    def of(d: np.ndarray) -> "DistanceStats":
+        if len(d) == 0:
+            raise InputError(None, "no surface samples fall in the face region")
+        return DistanceStats(float(np.sqrt(np.mean(d ** 2))), float(d.mean()), float(np.median(d)),
+                             float(np.percentile(d, 95)), float(d.max()), int(len(d)))
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """What `evaluate` measured. `model_errors` is each model vertex's distance to the scan
+    (normalised), for heat maps; `alignment` maps model coordinates into the scan's."""
+    table: dict[str, float]
+    table_counts: dict[str, int]
+    scan_to_model: DistanceStats
+    model_to_scan: DistanceStats
+    hausdorff: float
+    alignment: Similarity
+    normalisation: float
+    model_errors: np.ndarray = field(repr=False)
+
+    def summary(self) -> dict:
+        return {"table1_mean_abs_dz": self.table, "table1_points": self.table_counts,
+                "scan_to_model": vars(self.scan_to_model), "model_to_scan": vars(self.model_to_scan),
+                "hausdorff": self.hausdorff, "normalisation": self.normalisation,
+                "alignment": self.alignment.as_dict()}
+
+
+def evaluate(model: o3d.geometry.TriangleMesh, model_landmarks: dict[str, np.ndarray],
+             scan: o3d.geometry.TriangleMesh, scan_landmarks: dict[str, np.ndarray],
+             head_height: float | None = None, params: EvaluationParams = EvaluationParams()) -> Evaluation:
+    """Align `model` to `scan`, then measure Table 1's depth errors and the face-region
+    surface distances both ways. Landmarks: label -> (3,) position, each mesh's units."""
+    norm = normalisation(scan, scan_landmarks, head_height)
+    alignment = align(model, model_landmarks, scan, scan_landmarks, params)
+    model_v = alignment.apply(np.asarray(model.vertices)) * norm
+    scan_v = np.asarray(scan.vertices) * norm
+    lm = {k: np.asarray(v, float) * norm for k, v in scan_landmarks.items()}
+    model_n = _mesh(model_v, np.asarray(model.triangles))
+    scan_n = _mesh(scan_v, np.asarray(scan.triangles))
+    table, counts = depth_errors(model_n, scan_n, lm)
+    centre, radius = face_region(lm, params.face_radius)
+    s2m = _face_distances(scan_n, model_n, centre, radius, params)
+    m2s = _face_distances(model_n, scan_n, centre, radius, params)
+    vertex_err = _scene(scan_n).compute_distance(_tensor(model_v)).numpy().astype(float)
+    return Evaluation(table, counts, DistanceStats.of(s2m), DistanceStats.of(m2s),
+                      float(max(s2m.max(), m2s.max())), alignment, norm, vertex_err)
+
+
+def normalisation(scan, landmarks, head_height: float | None = None) -> float:
+    """The factor that makes the head height 2 (y spans [-1, 1] in the paper)."""
+    if head_height is None:
+        if "chin" not in landmarks:
+            raise InputError(None, "scan landmarks need 'chin' (or a head_height) to normalise")
+        head_height = float(np.asarray(scan.vertices)[:, 1].max() - landmarks["chin"][1])
+    if not head_height > 0:
+        raise InputError(None, f"head height must be positive, got {head_height}")
+    return 2.0 / head_height
+
+
+def face_region(landmarks: dict[str, np.ndarray], factor: float) -> tuple[np.ndarray, float]:
+    """Centre and radius of the face region: factor x outer-eye distance around the
+    point between nose tip and nose bridge."""
+    need = ("nose_tip", "nose_bridge", "right_eye_outer", "left_eye_outer")
+    missing = [k for k in need if k not in landmarks]
+    if missing:
+        raise InputError(None, f"landmarks lack {', '.join(missing)} for the face region")
+    centre = (landmarks["nose_tip"] + landmarks["nose_bridge"]) / 2
+    return centre, factor * float(np.linalg.norm(landmarks["right_eye_outer"] - landmarks["left_eye_outer"]))
+
+
+def align(model, model_landmarks, scan, scan_landmarks, params: EvaluationParams) -> Similarity:
+    """Similarity from the shared labels (Umeyama), then rigid point-to-plane ICP on the
+    face region (when params.refine). Returns the model -> scan map."""
+    shared = sorted(set(model_landmarks) & set(scan_landmarks))
+    if len(shared) < 3:
+        raise InputError(None, f"model and scan share only {len(shared)} labelled points; need 3")
+    sim = fit_similarity(np.array([model_landmarks[k] for k in shared], float),
+                         np.array([scan_landmarks[k] for k in shared], float))
+    if not params.refine:
+        return sim
+    centre, radius = face_region({k: np.asarray(v, float) for k, v in scan_landmarks.items()},
+                                 params.face_radius)
+    source = _face_cloud(_mesh(sim.apply(np.asarray(model.vertices)), np.asarray(model.triangles)),
+                         centre, radius, 20_000, params.seed)
+    target = _face_cloud(scan, centre, radius, 50_000, params.seed)
+    icp = o3d.pipelines.registration.registration_icp(
+        source, target, 0.1 * radius, np.eye(4),
+        o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=params.icp_iterations))
+    return Similarity.from_matrix(icp.transformation).compose(sim)
+
+
+def depth_errors(model, scan, landmarks) -> tuple[dict[str, float], dict[str, int]]:
+    """The paper's protocol: test points at 1/4, 1/2, 3/4 of the lines joining labelled
+    points; at each (x, y) compare the z of model and scan (rays cast along -z);
+    mean |dz| per region. Normalised meshes and landmarks."""
+    table, counts = {}, {}
+    for region, pairs in _region_pairs(landmarks).items():
+        a = np.array([landmarks[p] for p, _ in pairs])
+        b = np.array([landmarks[q] for _, q in pairs])
+        points = (a[:, None] + np.array([0.25, 0.5, 0.75])[None, :, None] * (b - a)[:, None]).reshape(-1, 3)
+        dz = _front_depth(model, points) - _front_depth(scan, points)
+        dz = dz[np.isfinite(dz)]
+        table[region] = float(np.abs(dz).mean()) if len(dz) else float("nan")
+        counts[region] = int(len(dz))
+    return table, counts
+
+
+def _region_pairs(landmarks) -> dict[str, list[tuple[str, str]]]:
+    have = set(landmarks)
+    within = lambda group: [(p, q) for i, p in enumerate(group) for q in group[i + 1:] if {p, q} <= have]
+    return {"eyes": within(_EYES), "mouth": within(_MOUTH),
+            "cheeks": [pair for pair in _CHEEKS if set(pair) <= have]}
+
+
+def _front_depth(mesh, points: np.ndarray) -> np.ndarray:
+    """z of the first surface hit by a ray cast along -z through each point's (x, y); nan on a miss."""
+    top = np.asarray(mesh.vertices)[:, 2].max() + 1.0
+    rays = np.hstack([points[:, :2], np.full((len(points), 1), top), np.tile([0.0, 0.0, -1.0], (len(points), 1))])
+    hit = _scene(mesh).cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy().astype(float)
+    return np.where(np.isfinite(hit), top - hit, np.nan)
+
+
+def _face_distances(sampled, target, centre, radius, params) -> np.ndarray:
+    points = np.asarray(_face_cloud(sampled, centre, radius, params.samples, params.seed).points)
+    return _scene(target).compute_distance(_tensor(points)).numpy().astype(float)
+
+
+def _face_cloud(mesh, centre, radius, n, seed) -> o3d.geometry.PointCloud:
+    """Uniform samples of the mesh's face region (near `centre`, normal towards +z)."""
+    o3d.utility.random.seed(seed)
+    cloud = mesh.sample_points_uniformly(n, use_triangle_normal=True)
+    P, N = np.asarray(cloud.points), np.asarray(cloud.normals)
+    keep = np.flatnonzero((np.linalg.norm(P - centre, axis=1) < radius) & (N[:, 2] > 0))
+    return cloud.select_by_index(keep)
+
+
+def _mesh(vertices, triangles) -> o3d.geometry.TriangleMesh:
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
+    mesh.compute_triangle_normals()
+    return mesh
+
+
+def _scene(mesh) -> o3d.t.geometry.RaycastingScene:
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(_tensor(np.asarray(mesh.vertices)), o3d.core.Tensor(np.asarray(mesh.triangles).astype(np.uint32)))
+    return scene
+
+
+def _tensor(points: np.ndarray) -> o3d.core.Tensor:
+    return o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
+
+
+def surface_distances(sampled: o3d.geometry.TriangleMesh, target: o3d.geometry.TriangleMesh,
+                      samples: int, seed: int = 0) -> DistanceStats:
+    """One-way distances from `samples` uniform points on `sampled` to `target`'s surface
+    (Open3D RaycastingScene), in the meshes' units: the figure pymeshlab's Hausdorff
+    filter computes, and `reference_distances` checks."""
+    o3d.utility.random.seed(seed)
+    points = np.asarray(sampled.sample_points_uniformly(samples).points)
+    return DistanceStats.of(_scene(target).compute_distance(_tensor(points)).numpy().astype(float))
+
+
+def reference_distances(sampled: o3d.geometry.TriangleMesh, target: o3d.geometry.TriangleMesh,
+                        samples: int) -> DistanceStats:
+    """pymeshlab's one-way Hausdorff sampling of the same figure (mean, RMS, max; median
+    and p95 are not reported by it and come back as nan)."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    for mesh in (sampled, target):
+        ms.add_mesh(pymeshlab.Mesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles)))
+    diag = float(np.linalg.norm(np.ptp(np.asarray(target.vertices), axis=0)))
+    out = ms.get_hausdorff_distance(sampledmesh=0, targetmesh=1, samplenum=samples, sampleface=True,
+                                    samplevert=False, maxdist=pymeshlab.PureValue(diag))
+    return DistanceStats(out["RMS"], out["mean"], float("nan"), float("nan"), out["max"], int(out["n_samples"]))

@@ -1,0 +1,109 @@
+"""Evaluation against a scan, on spheres whose errors are known in closed form."""
+import numpy as np
+import open3d as o3d
+import pytest
+
+from o3dface.errors import InputError
+from o3dface.evaluate import (EvaluationParams, evaluate, reference_distances,
+                              surface_distances)
+from o3dface.labels import LABELS
+from o3dface.transforms import Similarity
+
+R_SCAN, R_MODEL = 10.0, 10.2
+DIRECTIONS = {  # where each label sits on the sphere, seen from +z
+    "right_eye_outer": (-0.45, 0.25), "right_eye_inner": (-0.15, 0.25),
+    "left_eye_inner": (0.15, 0.25), "left_eye_outer": (0.45, 0.25),
+    "nose_bridge": (0.0, 0.28), "nose_tip": (0.0, 0.0),
+    "mouth_right": (-0.25, -0.3), "mouth_left": (0.25, -0.3), "chin": (0.0, -0.6),
+}
+
+
+def sphere(radius, resolution=80):
+    mesh = o3d.geometry.TriangleMesh.create_sphere(radius, resolution)
+    mesh.compute_triangle_normals()
+    return mesh
+
+
+def landmarks(radius):
+    return {k: radius * np.array([x, y, np.sqrt(1 - x * x - y * y)]) for k, (x, y) in DIRECTIONS.items()}
+
+
+def moved(mesh, sim):
+    out = o3d.geometry.TriangleMesh(mesh)
+    out.vertices = o3d.utility.Vector3dVector(sim.apply(np.asarray(mesh.vertices)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def result():
+    angle = np.radians(30)
+    sim = Similarity(2.5, np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0],
+                                    [-np.sin(angle), 0, np.cos(angle)]]), np.array([3.0, -1.0, 7.0]))
+    scan_lm = landmarks(R_SCAN)
+    model = moved(sphere(R_MODEL), sim)
+    model_lm = {k: sim.apply(v[None])[0] for k, v in scan_lm.items()}
+    return evaluate(model, model_lm, sphere(R_SCAN), scan_lm,
+                    params=EvaluationParams(samples=50_000, refine=False))
+
+
+def test_normalisation_makes_the_head_height_two(result):
+    chin_y = R_SCAN * DIRECTIONS["chin"][1]
+    assert result.normalisation == pytest.approx(2 / (R_SCAN - chin_y), rel=1e-3)
+
+
+def test_alignment_undoes_the_similarity(result):
+    assert result.alignment.scale == pytest.approx(1 / 2.5, rel=1e-3)
+
+
+def test_surface_distances_match_the_radius_gap(result):
+    gap = (R_MODEL - R_SCAN) * result.normalisation
+    for stats in (result.scan_to_model, result.model_to_scan):
+        assert stats.rms == pytest.approx(gap, rel=0.05)
+        assert stats.p95 == pytest.approx(gap, rel=0.08)
+    assert result.hausdorff == pytest.approx(gap, rel=0.15)
+
+
+def test_table1_depth_errors_match_the_closed_form(result):
+    lm = {k: v * result.normalisation for k, v in landmarks(R_SCAN).items()}
+    r1, r2 = R_SCAN * result.normalisation, R_MODEL * result.normalisation
+    for region in ("eyes", "mouth", "cheeks"):
+        assert result.table_counts[region] >= 9
+    eyes = [lm[k] for k in ("right_eye_outer", "right_eye_inner", "left_eye_inner", "left_eye_outer", "nose_bridge")]
+    points = np.array([a + f * (b - a) for i, a in enumerate(eyes) for b in eyes[i + 1:] for f in (0.25, 0.5, 0.75)])
+    rho2 = (points[:, :2] ** 2).sum(1)
+    expected = np.mean(np.sqrt(r2 ** 2 - rho2) - np.sqrt(r1 ** 2 - rho2))
+    assert result.table["eyes"] == pytest.approx(expected, rel=0.05)
+
+
+def test_icp_refinement_flatters_the_error(result):
+    """A front cap of a larger sphere, slid back, lies close to the smaller one:
+    the rigid refinement hides most of the radius gap."""
+    model, scan = sphere(R_MODEL, 60), sphere(R_SCAN, 60)
+    lm = landmarks(R_SCAN)
+    refined = evaluate(model, lm, scan, lm, params=EvaluationParams(samples=30_000, refine=True))
+    assert refined.scan_to_model.rms < 0.6 * result.scan_to_model.rms
+
+
+def test_model_errors_are_per_vertex(result):
+    gap = (R_MODEL - R_SCAN) * result.normalisation
+    assert result.model_errors.shape == (len(sphere(R_MODEL).vertices),)
+    assert np.median(result.model_errors) == pytest.approx(gap, rel=0.05)
+
+
+def test_distances_agree_with_pymeshlab_within_five_percent():
+    scan = sphere(R_SCAN, 40)
+    model = o3d.geometry.TriangleMesh(scan)
+    v = np.asarray(model.vertices)
+    model.vertices = o3d.utility.Vector3dVector(v * [1.0, 1.0, 1.08] + [0.1, 0.0, 0.0])
+    ours = surface_distances(model, scan, 100_000)
+    theirs = reference_distances(model, scan, 100_000)
+    assert ours.rms == pytest.approx(theirs.rms, rel=0.05)
+    assert ours.mean == pytest.approx(theirs.mean, rel=0.05)
+    assert ours.max == pytest.approx(theirs.max, rel=0.05)
+
+
+def test_too_few_shared_labels_is_an_input_error():
+    scan = sphere(R_SCAN, 20)
+    lm = landmarks(R_SCAN)
+    with pytest.raises(InputError, match="share only 2 labelled points"):
+        evaluate(scan, {k: lm[k] for k in LABELS[:2]}, scan, lm)
