@@ -1,0 +1,196 @@
+"""A view-independent cylindrical texture map from calibrated photographs
+(Section 4 of the paper, after Pighin et al. 1998).
+
+Each texel (angle around the head's vertical axis, height) is the surface point that a
+ray from the axis meets. Its colour blends the views that see it, weighted by how
+squarely each sees it (cosine between normal and viewing direction) and how far it lies
+from that view's silhouette; both weights fall smoothly to zero, so there is no seam
+where one view takes over from another. Texels no view sees are filled from their
+neighbours so that filtering never pulls in black.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from .errors import InputError
+from .io import Cameras
+from .transforms import Similarity
+
+
+@dataclass(frozen=True)
+class TextureParams:
+    """size: texture width and height in texels. cosine_power: sharpness of the
+    squareness weight (cos^p). feather_px: distance from a view's silhouette, in image
+    pixels, over which its weight ramps from 0 to 1. depth_tolerance: how far (relative
+    to the distance from the camera) the first hit may lie from the texel's point and
+    still count as seeing it. min_cosine: views seeing a texel more obliquely give it
+    nothing. min_weight: texels whose summed weight is below it fade into the colour of
+    their better-seen neighbours."""
+    size: int = 1024
+    cosine_power: float = 2.0
+    feather_px: float = 12.0
+    depth_tolerance: float = 2e-3
+    min_cosine: float = 0.1
+    min_weight: float = 0.25
+
+
+@dataclass(frozen=True)
+class TextureReport:
+    texels_covered: int
+    texels_filled: int
+    views_used: int
+    seconds: float
+
+
+def cylindrical_texture(mesh: o3d.geometry.TriangleMesh, cameras: Cameras, images: dict[str, np.ndarray],
+                        head_frame: Similarity, params: TextureParams = TextureParams()
+                        ) -> tuple[o3d.geometry.TriangleMesh, TextureReport]:
+    """A copy of `mesh` with cylindrical UVs and a texture blended from `images`.
+
+    head_frame: maps head-frame coordinates (Y up the turning axis, +Z out of the face)
+    into the mesh's frame; the map's seam lies at the back of the head.
+    images: view name -> (h, w, 3) uint8 RGB, calibrated by `cameras`.
+    """
+    start = time.perf_counter()
+    views = [v for v in cameras.views if v in images]
+    if not views:
+        raise InputError(None, "no image has a calibrated camera to texture from")
+    vertices = np.asarray(mesh.vertices)
+    local = head_frame.inverse().apply(vertices)
+    y_range = (local[:, 1].min(), local[:, 1].max())
+    scene = _scene(mesh)
+    points, normals, hit = _texel_points(scene, head_frame, y_range, params.size)
+    total = np.zeros((params.size, params.size, 3))
+    weight = np.zeros((params.size, params.size))
+    for name in views:
+        w, colour = _view_contribution(scene, cameras, name, images[name], points, normals, hit, params)
+        total += w[..., None] * colour
+        weight += w
+    covered = weight > 1e-6
+    texture = np.where(covered[..., None], total / np.maximum(weight, 1e-12)[..., None], 0.0)
+    texture = _fill_uncovered(texture.astype(np.float32), np.clip(weight / params.min_weight, 0.0, 1.0))
+    out = o3d.geometry.TriangleMesh(mesh)
+    out.triangle_uvs = o3d.utility.Vector2dVector(_triangle_uvs(local, np.asarray(mesh.triangles), y_range))
+    out.textures = [o3d.geometry.Image(np.ascontiguousarray(np.clip(np.rint(texture), 0, 255).astype(np.uint8)))]
+    out.triangle_material_ids = o3d.utility.IntVector(np.zeros(len(mesh.triangles), np.int32))
+    out.vertex_colors = o3d.utility.Vector3dVector(_vertex_colours(out, texture))
+    report = TextureReport(int(covered.sum()), int((~covered).sum()), len(views), time.perf_counter() - start)
+    return out, report
+
+
+def _texel_points(scene, head_frame: Similarity, y_range, size: int):
+    """Cast a ray outwards from the axis for every texel: (size, size, 3) points and
+    normals in the mesh frame, and the hit mask."""
+    u = (np.arange(size) + 0.5) / size
+    v = (np.arange(size) + 0.5) / size
+    theta = 2 * np.pi * u - np.pi                      # 0 at the face (+Z), seam at the back
+    height = y_range[1] - v * (y_range[1] - y_range[0])  # row 0 at the top of the head
+    T, H = np.meshgrid(theta, height)
+    origin_local = np.stack([np.zeros_like(T), H, np.zeros_like(T)], axis=-1).reshape(-1, 3)
+    dir_local = np.stack([np.sin(T), np.zeros_like(T), np.cos(T)], axis=-1).reshape(-1, 3)
+    origin = head_frame.apply(origin_local)
+    direction = dir_local @ head_frame.R.T
+    ans = scene.cast_rays(_tensor(np.hstack([origin, direction])))
+    t_hit = ans["t_hit"].numpy().astype(float)
+    hit = np.isfinite(t_hit)
+    points = origin + np.where(hit, t_hit, 0.0)[:, None] * direction
+    normals = ans["primitive_normals"].numpy().astype(float)
+    return points.reshape(size, size, 3), normals.reshape(size, size, 3), hit.reshape(size, size)
+
+
+def _view_contribution(scene, cameras: Cameras, name: str, image: np.ndarray, points, normals, hit, params):
+    """Weight (size, size) and colour (size, size, 3) that view `name` gives each texel."""
+    view = cameras.views[name]
+    flat_p, flat_n, flat_hit = points.reshape(-1, 3), normals.reshape(-1, 3), hit.ravel()
+    to_camera = view.centre - flat_p
+    distance = np.linalg.norm(to_camera, axis=1)
+    cosine = np.einsum("ij,ij->i", flat_n, to_camera) / np.maximum(distance, 1e-12)
+    pixels = cameras.project(name, flat_p)
+    h, w = image.shape[:2]
+    inside = (pixels[:, 0] >= 0) & (pixels[:, 0] <= w - 1) & (pixels[:, 1] >= 0) & (pixels[:, 1] <= h - 1)
+    candidate = flat_hit & inside & (cosine > params.min_cosine)
+    seen = np.zeros_like(candidate)
+    idx = np.flatnonzero(candidate)
+    rays = np.hstack([np.repeat(view.centre[None], len(idx), 0), -to_camera[idx] / distance[idx, None]])
+    first = scene.cast_rays(_tensor(rays))["t_hit"].numpy().astype(float)
+    seen[idx] = np.abs(first - distance[idx]) <= params.depth_tolerance * distance[idx]
+    edge = _silhouette_distance(scene, cameras, name, (w, h))
+    px = np.clip(np.rint(pixels), 0, [w - 1, h - 1]).astype(int)
+    feather = np.clip(edge[px[:, 1], px[:, 0]] / params.feather_px, 0.0, 1.0)
+    squareness = np.clip((cosine - params.min_cosine) / (1 - params.min_cosine), 0.0, 1.0) ** params.cosine_power
+    weight = np.where(seen, squareness * _smoothstep(feather), 0.0)
+    maps = pixels.astype(np.float32).reshape(points.shape[0], points.shape[1], 2)
+    colour = cv2.remap(image, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return weight.reshape(hit.shape), colour.astype(float)
+
+
+def _silhouette_distance(scene, cameras: Cameras, name: str, size) -> np.ndarray:
+    """Each pixel's distance (px) to the edge of the mesh's silhouette in view `name`."""
+    w, h = size
+    view = cameras.views[name]
+    u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    rays_cam = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3) @ np.linalg.inv(cameras.K).T
+    rays_world = rays_cam @ view.R
+    origins = np.repeat(view.centre[None], len(rays_world), 0)
+    mask = np.isfinite(scene.cast_rays(_tensor(np.hstack([origins, rays_world])))["t_hit"].numpy())
+    return cv2.distanceTransform(mask.reshape(h, w).astype(np.uint8), cv2.DIST_L2, 5)
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    return x * x * (3 - 2 * x)
+
+
+def _fill_uncovered(texture: np.ndarray, confidence: np.ndarray) -> np.ndarray:
+    """Blend each texel with a push-pull fill from its neighbours by (1 - confidence):
+    unseen texels take their neighbours' colour, barely seen ones fade into it."""
+    levels = [(texture * confidence[..., None], confidence.astype(np.float32))]
+    while min(levels[-1][1].shape) > 4:
+        colour, weight = (cv2.resize(a, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA) for a in levels[-1])
+        levels.append((colour, weight))
+    result = levels[-1][0] / np.maximum(levels[-1][1], 1e-6)[..., None]
+    for colour, weight in reversed(levels[:-1]):
+        up = cv2.resize(result, (weight.shape[1], weight.shape[0]), interpolation=cv2.INTER_LINEAR)
+        c = np.clip(weight, 0.0, 1.0)[..., None]
+        result = colour / np.maximum(weight, 1e-6)[..., None] * c + up * (1 - c)
+    return result.astype(np.float32)
+
+
+def _triangle_uvs(local: np.ndarray, triangles: np.ndarray, y_range) -> np.ndarray:
+    """Per-corner (u, v) in Open3D's convention (v up from the texture's bottom row),
+    with a triangle that straddles the back seam unwrapped onto one side."""
+    theta = np.arctan2(local[:, 0], local[:, 2])
+    u = (theta + np.pi) / (2 * np.pi)
+    v = (local[:, 1] - y_range[0]) / (y_range[1] - y_range[0])
+    tri_u = u[triangles]
+    wraps = tri_u.max(axis=1) - tri_u.min(axis=1) > 0.5
+    tri_u[wraps] = np.where(tri_u[wraps] < 0.5, tri_u[wraps] + 1.0, tri_u[wraps])
+    return np.stack([tri_u.ravel(), v[triangles].ravel()], axis=1)
+
+
+def _vertex_colours(mesh: o3d.geometry.TriangleMesh, texture: np.ndarray) -> np.ndarray:
+    """(n, 3) in [0, 1]: the texture at each vertex's UV (first corner that names it)."""
+    triangles = np.asarray(mesh.triangles).ravel()
+    uv = np.asarray(mesh.triangle_uvs)
+    first = np.zeros(len(mesh.vertices), int)
+    first[triangles[::-1]] = np.arange(len(triangles))[::-1]
+    size = texture.shape[0]
+    x = np.clip(uv[first, 0] % 1.0 * size - 0.5, 0, size - 1).astype(np.float32)
+    y = np.clip((1 - uv[first, 1]) * size - 0.5, 0, size - 1).astype(np.float32)
+    colours = cv2.remap(texture, x[None], y[None], cv2.INTER_LINEAR)[0]
+    return np.clip(colours / 255.0, 0.0, 1.0)
+
+
+def _scene(mesh) -> o3d.t.geometry.RaycastingScene:
+    legacy = o3d.geometry.TriangleMesh(mesh.vertices, mesh.triangles)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(legacy))
+    return scene
+
+
+def _tensor(a: np.ndarray) -> o3d.core.Tensor:
+    return o3d.core.Tensor(np.ascontiguousarray(a, dtype=np.float32))

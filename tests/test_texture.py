@@ -1,0 +1,100 @@
+"""The cylindrical texture reproduces a known surface colouring seen by calibrated views."""
+import numpy as np
+import open3d as o3d
+import pytest
+
+from o3dface.errors import InputError
+from o3dface.io import Cameras, View
+from o3dface.texture import TextureParams, cylindrical_texture
+from o3dface.transforms import Similarity
+
+SIZE = 320
+
+
+def colour_of(points: np.ndarray) -> np.ndarray:
+    """A smooth RGB pattern of 3D position, (n, 3) -> (n, 3) in [0, 255]."""
+    return np.stack([128 + 100 * np.sin(points[:, 0] / 3), 128 + 100 * np.cos(points[:, 1] / 4),
+                     128 + 80 * np.sin((points[:, 0] + points[:, 2]) / 5)], axis=1)
+
+
+def orbit(yaws_deg, distance=60.0) -> Cameras:
+    K = np.array([[500.0, 0, (SIZE - 1) / 2], [0, 500.0, (SIZE - 1) / 2], [0, 0, 1]])
+    views = {}
+    for i, yaw in enumerate(np.radians(yaws_deg)):
+        # The camera looks at the origin from yaw about +Y, OpenCV axes (y down).
+        centre = distance * np.array([np.sin(yaw), 0.0, np.cos(yaw)])
+        z = -centre / distance
+        x = np.cross([0.0, -1.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])
+        views[f"view_{i:02d}.png"] = View(R, -R @ centre)
+    return Cameras((SIZE, SIZE), K, views)
+
+
+def photograph(mesh, cameras: Cameras) -> dict[str, np.ndarray]:
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    u, v = np.meshgrid(np.arange(SIZE, dtype=float), np.arange(SIZE, dtype=float))
+    pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3)
+    images = {}
+    for name, view in cameras.views.items():
+        d = pix @ np.linalg.inv(cameras.K).T @ view.R
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        rays = np.hstack([np.repeat(view.centre[None], len(d), 0), d]).astype(np.float32)
+        t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        X = view.centre + np.where(np.isfinite(t), t, 0)[:, None] * d
+        img = np.where(np.isfinite(t)[:, None], colour_of(X), 0.0)
+        images[name] = np.clip(np.rint(img), 0, 255).astype(np.uint8).reshape(SIZE, SIZE, 3)
+    return images
+
+
+@pytest.fixture(scope="module")
+def textured():
+    mesh = o3d.geometry.TriangleMesh.create_sphere(10.0, 60)
+    cameras = orbit(np.linspace(-60, 60, 5))
+    out, report = cylindrical_texture(mesh, cameras, photograph(mesh, cameras), Similarity.identity(),
+                                      TextureParams(size=256))
+    return mesh, out, report
+
+
+def test_vertex_colours_match_the_surface_colouring_where_seen(textured):
+    mesh, out, _ = textured
+    V = np.asarray(mesh.vertices)
+    front = V[:, 2] > 3.0  # well inside the views' coverage
+    err = np.abs(np.asarray(out.vertex_colors)[front] * 255 - colour_of(V[front]))
+    assert np.median(err) < 3.0 and np.percentile(err, 95) < 10.0
+
+
+def test_uvs_look_up_the_right_texels(textured):
+    mesh, out, _ = textured
+    tex = np.asarray(out.textures[0]).astype(float)
+    uv = np.asarray(out.triangle_uvs)
+    corners = np.asarray(mesh.vertices)[np.asarray(out.triangles).ravel()]
+    front = corners[:, 2] > 3.0
+    col = np.clip(((uv[front, 0] % 1) * 256).astype(int), 0, 255)
+    row = np.clip(((1 - uv[front, 1]) * 256).astype(int), 0, 255)
+    err = np.abs(tex[row, col] - colour_of(corners[front]))
+    assert np.median(err) < 6.0
+
+
+def test_unseen_texels_are_filled_not_black(textured):
+    _, out, report = textured
+    tex = np.asarray(out.textures[0])
+    assert report.texels_filled > 0 and report.texels_covered > 0.2 * tex.shape[0] * tex.shape[1]
+    assert (tex.sum(axis=2) == 0).mean() < 0.01
+
+
+def test_no_seam_between_views(textured):
+    """Neighbouring texels across the hand-over between two views differ no more than the
+    pattern itself varies."""
+    _, out, _ = textured
+    tex = np.asarray(out.textures[0]).astype(float)
+    band = tex[64:192, 96:160]
+    jumps = np.abs(np.diff(band, axis=1)).max()
+    assert jumps < 12.0
+
+
+def test_no_calibrated_image_is_an_input_error():
+    mesh = o3d.geometry.TriangleMesh.create_sphere(10.0, 10)
+    with pytest.raises(InputError, match="no image has a calibrated camera"):
+        cylindrical_texture(mesh, orbit([0.0]), {}, Similarity.identity())
