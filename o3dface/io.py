@@ -88,6 +88,7 @@ def atomic_path(path: str | Path, protect: tuple[Path, ...] = ()) -> Iterator[Pa
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
+    os.chmod(tmp, 0o644)  # mkstemp makes it private; outputs are ordinary files
     tmp_path = Path(tmp)
     try:
         yield tmp_path
