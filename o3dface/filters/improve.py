@@ -1,0 +1,213 @@
+"""Mesh improvement: remove small and skinny facets, then a Laplacian smoothing that keeps
+the triangulation Delaunay (Section 3.5 of the paper).
+
+Skinny facets (radius-edge ratio above `max_radius_edge_ratio`) go by edge flips (an
+edge whose two opposite angles sum to more than pi is flipped, the Delaunay criterion,
+when its two facets are nearly coplanar so the shape is kept) and by collapsing the
+shortest edge of those a flip cannot fix (needles). The smoothing moves each interior
+vertex towards the centroid of its neighbours but keeps it on its one-ring: the target
+is mapped to its closest point on the vertex's own facets, i.e. expressed in barycentric
+coordinates of one of them, so the surface does not shrink; flips after each sweep keep
+the triangulation Delaunay.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+import scipy.sparse as sp
+
+from ..errors import InputError
+from ._geometry import closest_points_on_triangles
+from .quality import (QualityReport, corner_angles, edge_faces, make_mesh, measure, mesh_arrays,
+                      radius_edge_ratios, triangle_normals)
+
+
+@dataclass(frozen=True)
+class ImproveParams:
+    """max_radius_edge_ratio: facets above it are removed (2.0: min angle ~14.5 deg);
+    rounds: sweeps of flips, collapses and smoothing; flip_max_dihedral_deg: flips only
+    between facets this close to coplanar; smoothing_step: fraction of the way to the
+    target per sweep."""
+    max_radius_edge_ratio: float = 2.0
+    rounds: int = 12
+    flip_max_dihedral_deg: float = 25.0
+    smoothing_step: float = 0.8
+
+    def __post_init__(self):
+        if self.max_radius_edge_ratio <= 0.5 or self.rounds < 1 or not 0 < self.smoothing_step <= 1:
+            raise InputError("ImproveParams", "ratio must exceed 0.5, rounds >= 1, "
+                             "smoothing_step in (0, 1]")
+
+
+@dataclass(frozen=True)
+class ImproveReport:
+    flips: int
+    collapses: int
+    seconds: float
+    quality_before: QualityReport
+    quality_after: QualityReport
+
+
+def improve_mesh(mesh: o3d.geometry.TriangleMesh, *, params: ImproveParams = ImproveParams()):
+    """Remove skinny facets and smooth (module docstring). Returns (mesh, ImproveReport)."""
+    start = time.perf_counter()
+    vertices, triangles = mesh_arrays(mesh)
+    flips = collapses = 0
+    for _ in range(params.rounds):
+        triangles, n = flip_to_delaunay(vertices, triangles, params.flip_max_dihedral_deg)
+        flips += n
+        vertices, triangles, n = collapse_needles(vertices, triangles, params.max_radius_edge_ratio)
+        collapses += n
+        vertices = smooth_on_one_rings(vertices, triangles, params.smoothing_step)
+    triangles, n = flip_to_delaunay(vertices, triangles, params.flip_max_dihedral_deg)
+    flips += n
+    used = np.unique(triangles)
+    renumber = np.full(len(vertices), -1)
+    renumber[used] = np.arange(len(used))
+    new_mesh = make_mesh(vertices[used], renumber[triangles])
+    return new_mesh, ImproveReport(flips=flips, collapses=collapses,
+                                   seconds=time.perf_counter() - start,
+                                   quality_before=measure(mesh), quality_after=measure(new_mesh))
+
+
+def flip_to_delaunay(vertices, triangles, max_dihedral_deg: float, sweeps: int = 50):
+    """Flip non-Delaunay interior edges between nearly coplanar facets, in sweeps of
+    facet-disjoint flips. Returns (new (m, 3) triangles, number of flips)."""
+    triangles = triangles.copy()
+    total = 0
+    cos_max = np.cos(np.radians(max_dihedral_deg))
+    for _ in range(sweeps):
+        edges, edge_of, counts = edge_faces(triangles)
+        order = np.argsort(edge_of, kind="stable")
+        interior = np.flatnonzero(counts == 2)
+        rows = order.reshape(-1)[np.searchsorted(edge_of[order], interior)[:, None] + [0, 1]]
+        f1, i1, f2, i2 = rows[:, 0] // 3, rows[:, 0] % 3, rows[:, 1] // 3, rows[:, 1] % 3
+        angles = corner_angles(vertices, triangles)
+        excess = angles[f1, (i1 + 2) % 3] + angles[f2, (i2 + 2) % 3] - np.pi
+        normals = triangle_normals(vertices, triangles)
+        u, v = triangles[f1, i1], triangles[f1, (i1 + 1) % 3]
+        a, b = triangles[f1, (i1 + 2) % 3], triangles[f2, (i2 + 2) % 3]
+        new_key = np.sort(np.column_stack([a, b]), axis=1)
+        exists = _rows_in(new_key, edges)
+        ok = (excess > 1e-9) & (np.einsum("ij,ij->i", normals[f1], normals[f2]) > cos_max) & ~exists
+        ok &= _flip_keeps_orientation(vertices, u, v, a, b, normals[f1] + normals[f2])
+        chosen = _facet_disjoint(np.flatnonzero(ok), excess, f1, f2, len(triangles))
+        if len(chosen) == 0:
+            break
+        triangles[f1[chosen]] = np.column_stack([u[chosen], b[chosen], a[chosen]])
+        triangles[f2[chosen]] = np.column_stack([b[chosen], v[chosen], a[chosen]])
+        total += len(chosen)
+    return triangles, total
+
+
+def collapse_needles(vertices, triangles, max_ratio: float):
+    """Collapse the shortest edge of each facet above `max_ratio` whose shortest edge is
+    much shorter than its others (a needle), when the link condition holds, both ends are
+    interior and no neighbouring facet folds. Returns (vertices, triangles, count)."""
+    ratio = radius_edge_ratios(vertices, triangles)
+    edges, edge_of, counts = edge_faces(triangles)
+    border = np.zeros(len(vertices), bool)
+    border[edges[counts == 1].ravel()] = True
+    adjacency = _adjacency(edges, len(vertices))
+    vertices, triangles = vertices.copy(), triangles.copy()
+    touched = np.zeros(len(vertices), bool)
+    alive = np.ones(len(triangles), bool)
+    count = 0
+    for f in np.argsort(-ratio)[: int(np.count_nonzero(ratio > max_ratio))]:
+        if not alive[f]:
+            continue
+        corners = vertices[triangles[f]]
+        lengths = np.linalg.norm(corners[[1, 2, 0]] - corners, axis=1)
+        k = int(np.argmin(lengths))
+        u, w = int(triangles[f, k]), int(triangles[f, (k + 1) % 3])
+        if touched[u] or touched[w] or border[u] or border[w]:
+            continue
+        common = adjacency[u].multiply(adjacency[w]).nnz
+        if common != 2:
+            continue
+        merged = 0.5 * (vertices[u] + vertices[w])
+        if not _collapse_keeps_normals(vertices, triangles, alive, u, w, merged):
+            continue
+        touched[adjacency[u].indices] = touched[adjacency[w].indices] = True
+        alive[alive & (triangles == u).any(axis=1) & (triangles == w).any(axis=1)] = False
+        triangles[triangles == w] = u
+        vertices[u] = merged
+        touched[[u, w]] = True
+        count += 1
+    return vertices, triangles[alive], count
+
+
+def smooth_on_one_rings(vertices, triangles, step: float) -> np.ndarray:
+    """Move each interior vertex `step` of the way to its neighbours' centroid, mapped to
+    the closest point on its own facets; moves that would flip a facet are undone."""
+    edges, _, counts = edge_faces(triangles)
+    n = len(vertices)
+    border = np.zeros(n, bool)
+    border[edges[counts == 1].ravel()] = True
+    adjacency = _adjacency(edges, n)
+    degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1)
+    target = vertices + step * ((adjacency @ vertices) / degree[:, None] - vertices)
+    owner = triangles.ravel()
+    facet = np.repeat(np.arange(len(triangles)), 3)
+    corners = vertices[triangles[facet]]
+    closest = closest_points_on_triangles(target[owner], corners[:, 0], corners[:, 1], corners[:, 2])
+    distance = np.linalg.norm(closest - target[owner], axis=1)
+    order = np.lexsort((distance, owner))
+    first = order[np.r_[True, owner[order][1:] != owner[order][:-1]]]
+    moved = vertices.copy()
+    moved[owner[first]] = closest[first]
+    moved[border] = vertices[border]
+    before = triangle_normals(vertices, triangles)
+    after = triangle_normals(moved, triangles)
+    bad_facet = np.einsum("ij,ij->i", before, after) < 0.5
+    bad = np.zeros(n, bool)
+    bad[triangles[bad_facet].ravel()] = True
+    moved[bad] = vertices[bad]
+    return moved
+
+
+def _adjacency(edges, n) -> sp.csr_matrix:
+    return sp.coo_matrix((np.ones(2 * len(edges)), (edges.ravel(), edges[:, ::-1].ravel())),
+                         shape=(n, n)).tocsr()
+
+
+def _rows_in(rows: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """(k,) whether each sorted vertex pair of `rows` is an edge of sorted `table`."""
+    big = np.int64(table.max() + 1) if len(table) else 1
+    keys = table[:, 0] * big + table[:, 1]
+    return np.isin(rows[:, 0] * big + rows[:, 1], keys)
+
+
+def _flip_keeps_orientation(vertices, u, v, a, b, normal) -> np.ndarray:
+    """Both facets after the flip face along `normal` (the quad is convex)."""
+    n1 = triangle_normals(vertices, np.column_stack([u, b, a]), unit=False)
+    n2 = triangle_normals(vertices, np.column_stack([b, v, a]), unit=False)
+    return (np.einsum("ij,ij->i", n1, normal) > 0) & (np.einsum("ij,ij->i", n2, normal) > 0)
+
+
+def _facet_disjoint(candidates, score, f1, f2, n_facets) -> np.ndarray:
+    """Candidates whose score is the highest on both their facets (no facet flips twice)."""
+    best = np.full(n_facets, -np.inf)
+    np.maximum.at(best, f1[candidates], score[candidates])
+    np.maximum.at(best, f2[candidates], score[candidates])
+    keep = (score[candidates] >= best[f1[candidates]]) & (score[candidates] >= best[f2[candidates]])
+    chosen = candidates[keep]
+    _, first = np.unique(np.r_[f1[chosen], f2[chosen]], return_index=True)
+    once = np.zeros(2 * len(chosen), bool)
+    once[first] = True
+    return chosen[once[:len(chosen)] & once[len(chosen):]]
+
+
+def _collapse_keeps_normals(vertices, triangles, alive, u, w, merged) -> bool:
+    """No facet around u or w (other than the two removed) turns by more than 60 deg."""
+    around = alive & ((triangles == u) | (triangles == w)).any(axis=1)
+    around &= ~((triangles == u).any(axis=1) & (triangles == w).any(axis=1))
+    tris = triangles[around]
+    before = triangle_normals(vertices, tris)
+    moved = vertices.copy()
+    moved[[u, w]] = merged
+    after = triangle_normals(moved, np.where(tris == w, u, tris))
+    return bool(np.all(np.einsum("ij,ij->i", before, after) > 0.5))

@@ -1,0 +1,97 @@
+"""Fine deformation (filters/cavity.py): moves, insertions and the modified cavity."""
+import numpy as np
+import open3d as o3d
+import pytest
+
+from o3dface.errors import InputError
+from o3dface.filters.cavity import CavityParams, insert_points
+from o3dface.filters.quality import mesh_arrays, triangle_normals
+
+
+def _sphere(subdivisions=2):
+    mesh = o3d.geometry.TriangleMesh.create_icosahedron(1.0).subdivide_midpoint(subdivisions)
+    v = np.asarray(mesh.vertices)
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    return mesh
+
+
+def _on_sphere(n, seed, noise=0.0):
+    rng = np.random.default_rng(seed)
+    p = rng.normal(size=(n, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    return p * (1 + rng.normal(0, noise, (n, 1)))
+
+
+def _facets_against(mesh, normal):
+    """Number of facets around the newest vertex whose normal opposes `normal`."""
+    v, t = mesh_arrays(mesh)
+    fan = t[(t == len(v) - 1).any(axis=1)]
+    return int(np.count_nonzero(triangle_normals(v, fan) @ normal < 0))
+
+
+def test_random_insertions_keep_sphere_manifold_oriented_and_unfolded():
+    mesh = _sphere()
+    result, report = insert_points(mesh, _on_sphere(300, 0), params=CavityParams())
+    q = report.quality_after
+    assert q.edge_manifold and q.vertex_manifold and q.oriented
+    assert q.self_intersecting_pairs == 0
+    assert report.inserted > 100
+    assert len(result.vertices) == len(mesh.vertices) + report.inserted
+    v, t = mesh_arrays(result)
+    outward = np.einsum("ij,ij->i", triangle_normals(v, t), v[t].mean(axis=1))
+    assert np.all(outward > 0)
+
+
+def test_counts_add_up_and_far_points_are_rejected():
+    points = np.vstack([_on_sphere(200, 1), _on_sphere(50, 2) * 1.5])
+    _, report = insert_points(_sphere(), points, params=CavityParams())
+    rejected = report.rejected_far + report.rejected_curvature + report.rejected_visibility
+    assert report.moved + report.inserted + rejected == report.n_points == 250
+    assert report.rejected_far == 50
+    assert report.face_splits <= report.inserted
+
+
+def test_points_near_vertices_move_them_without_new_vertices():
+    mesh = _sphere()
+    v = np.asarray(mesh.vertices)
+    targets = v[[0, 5, 9]] * 1.01
+    result, report = insert_points(mesh, targets, params=CavityParams())
+    assert report.moved == 3 and report.inserted == 0
+    assert len(result.vertices) == len(v)
+    assert np.allclose(np.asarray(result.vertices)[[0, 5, 9]], targets)
+
+
+def test_input_mesh_is_not_modified():
+    mesh = _sphere()
+    before = np.asarray(mesh.vertices).copy(), np.asarray(mesh.triangles).copy()
+    insert_points(mesh, _on_sphere(100, 3))
+    assert np.array_equal(np.asarray(mesh.vertices), before[0])
+    assert np.array_equal(np.asarray(mesh.triangles), before[1])
+
+
+@pytest.mark.parametrize("frac,height", [(0.1, 0.05), (0.05, 0.02), (0.2, 0.0)])
+def test_modified_cavity_avoids_the_fold_the_plain_cavity_makes_at_a_spike(frac, height):
+    """A sphere with one vertex pulled out into a sharp spike; t lies beside the tip on
+    one side. Every facet around the tip has a diametral ball holding t's mapping, so the
+    plain cavity spans the tip and joins t to vertices it sees only through the spike:
+    new facets fold over, facing away from the side t was inserted on."""
+    mesh = _sphere()
+    v = np.asarray(mesh.vertices)
+    v[0] *= 1.8
+    vertices, triangles = mesh_arrays(mesh)
+    face = int(np.flatnonzero((triangles == 0).any(axis=1))[0])
+    normal = triangle_normals(vertices, triangles)[face]
+    point = vertices[0] + frac * (vertices[triangles[face]].mean(axis=0) - vertices[0])
+    point = point + height * normal
+    params = dict(max_distance=5.0, max_radius_edge_ratio=1e9, move_radius=0.01)
+    plain, plain_report = insert_points(mesh, point[None], params=CavityParams(modified=False, **params))
+    modified, modified_report = insert_points(mesh, point[None], params=CavityParams(**params))
+    assert plain_report.inserted == modified_report.inserted == 1
+    assert modified_report.mean_cavity_size < plain_report.mean_cavity_size
+    assert _facets_against(plain, normal) >= 1
+    assert _facets_against(modified, normal) == 0
+
+
+def test_bad_points_raise_input_error():
+    with pytest.raises(InputError):
+        insert_points(_sphere(), np.zeros((4, 2)))
