@@ -314,7 +314,8 @@ MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf", ".off", ".stl")
 def read_mesh(path: str | Path, *, texture: str | Path | None = None) -> o3d.geometry.TriangleMesh:
     """A mesh file -> TriangleMesh, validated: triangles present, vertices finite,
     indices in range. `texture` binds an image to the mesh's UVs (a file whose
-    material names none, like the sample scan's)."""
+    material names none, like the sample scan's). Textures are held as Open3D holds
+    them, bottom row first (row = v * height); its OBJ reader and writer flip them."""
     path = Path(path)
     if not path.is_file():
         raise MeshError(path, "mesh file not found")
@@ -329,7 +330,8 @@ def read_mesh(path: str | Path, *, texture: str | Path | None = None) -> o3d.geo
         image = read_image(texture)
         if not mesh.has_triangle_uvs():
             raise MeshError(path, f"has no UVs, so the texture {texture} cannot be bound")
-        mesh.textures = [o3d.geometry.Image(np.ascontiguousarray(image))]
+        # Open3D keeps a texture bottom row first (row = v * height), as OpenGL does.
+        mesh.textures = [o3d.geometry.Image(np.ascontiguousarray(image[::-1]))]
         mesh.triangle_material_ids = o3d.utility.IntVector(np.zeros(len(mesh.triangles), np.int32))
     return mesh
 

@@ -76,7 +76,8 @@ def cylindrical_texture(mesh: o3d.geometry.TriangleMesh, cameras: Cameras, image
     texture = _fill_uncovered(texture.astype(np.float32), np.clip(weight / params.min_weight, 0.0, 1.0))
     out = o3d.geometry.TriangleMesh(mesh)
     out.triangle_uvs = o3d.utility.Vector2dVector(_triangle_uvs(local, np.asarray(mesh.triangles), y_range))
-    out.textures = [o3d.geometry.Image(np.ascontiguousarray(np.clip(np.rint(texture), 0, 255).astype(np.uint8)))]
+    upright = np.clip(np.rint(texture), 0, 255).astype(np.uint8)
+    out.textures = [o3d.geometry.Image(np.ascontiguousarray(upright[::-1]))]  # Open3D: bottom row first
     out.triangle_material_ids = o3d.utility.IntVector(np.zeros(len(mesh.triangles), np.int32))
     out.vertex_colors = o3d.utility.Vector3dVector(_vertex_colours(out, texture))
     report = TextureReport(int(covered.sum()), int((~covered).sum()), len(views), time.perf_counter() - start)

@@ -207,7 +207,18 @@ def test_texture_is_bound_through_uvs(tmp_path):
     io.write_mesh(tmp_path / "box.obj", mesh)
     textured = io.read_mesh(tmp_path / "box.obj", texture=tmp_path / "tex.png")
     assert textured.has_triangle_uvs()
-    assert np.asarray(textured.textures[0]).shape == (24, 32, 3)
+    held = np.asarray(textured.textures[0])
+    np.testing.assert_array_equal(held[0], io.read_image(tmp_path / "tex.png")[-1])  # bottom row first
+
+
+def test_obj_round_trip_keeps_the_texture_layout(tmp_path):
+    mesh = o3d.geometry.TriangleMesh.create_box(create_uv_map=True)
+    texture = np.zeros((8, 8, 3), np.uint8)
+    texture[0] = 255
+    mesh.textures = [o3d.geometry.Image(texture)]
+    mesh.triangle_material_ids = o3d.utility.IntVector(np.zeros(len(mesh.triangles), np.int32))
+    io.write_mesh(tmp_path / "box.obj", mesh)
+    np.testing.assert_array_equal(np.asarray(io.read_mesh(tmp_path / "box.obj").textures[0]), texture)
 
 
 def test_obj_writes_its_material_and_texture(tmp_path):

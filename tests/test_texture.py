@@ -67,12 +67,12 @@ def test_vertex_colours_match_the_surface_colouring_where_seen(textured):
 
 def test_uvs_look_up_the_right_texels(textured):
     mesh, out, _ = textured
-    tex = np.asarray(out.textures[0]).astype(float)
+    tex = np.asarray(out.textures[0]).astype(float)  # Open3D's layout: row = v * height
     uv = np.asarray(out.triangle_uvs)
     corners = np.asarray(mesh.vertices)[np.asarray(out.triangles).ravel()]
     front = corners[:, 2] > 3.0
     col = np.clip(((uv[front, 0] % 1) * 256).astype(int), 0, 255)
-    row = np.clip(((1 - uv[front, 1]) * 256).astype(int), 0, 255)
+    row = np.clip((uv[front, 1] * 256).astype(int), 0, 255)
     err = np.abs(tex[row, col] - colour_of(corners[front]))
     assert np.median(err) < 6.0
 
