@@ -36,9 +36,36 @@ def main(argv: list[str] | None = None) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="o3dface", description="Textured 3D heads from a few uncalibrated photographs.")
     commands = parser.add_subparsers(title="commands", required=True, metavar="COMMAND", parser_class=_Parser)
-    for add in (add_synth, add_render):
+    for add in (add_demo, add_synth, add_render):
         add(commands)
     return parser
+
+
+# ---------------------------------------------------------------- demo
+def add_demo(commands) -> None:
+    p = commands.add_parser("demo", help="the whole job on the bundled sample subject",
+                            description="Render the bundled sample's views (9 over +-40 degrees, 1024x1024, "
+                                        "0.5 px click noise) and snapshots of the subject into --out.")
+    p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default: demo_out)")
+    p.add_argument("--size", default="1024x1024", help="image size WxH in pixels (default: 1024x1024)")
+    p.set_defaults(run=run_demo)
+
+
+def run_demo(args) -> int:
+    from .render import SnapshotParams, snapshots
+    from .synth import SynthParams, load_subject, make_dataset
+    say = lambda m: print(m, file=sys.stderr, flush=True)
+    subject = load_subject("sample")
+    params = SynthParams(views=9, yaw_deg=40.0, noise_px=0.5, size=parse_size(args.size), seed=0)
+    say(f"[1/2] rendering {params.views} views of {subject.name} into {args.out / 'dataset'}")
+    written = make_dataset(subject, args.out / "dataset", params, progress=say)
+    say("[2/2] snapshots of the subject")
+    shots = snapshots(subject.mesh, args.out / "snapshots", SnapshotParams(size=(640, 640)))
+    for what, path in written.items():
+        print(f"{what}: {path}")
+    for path in shots:
+        print(f"snapshot: {path}")
+    return 0
 
 
 # ---------------------------------------------------------------- synth
