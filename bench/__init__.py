@@ -1,0 +1,1 @@
+"""Benchmarks: figures and ratios against the reference tools, run with `make bench`."""
