@@ -2,7 +2,7 @@
 
 Reads DATA/lee_perry_smith/ (LeePerrySmith.glb, Map-COL.jpg, the licence); writes
 head.obj + head.mtl + head_texture.jpg (the scan with its albedo bound through its UVs),
-scan.ply (UV seams merged: the closed ground-truth surface), landmarks.json (the nine
+scan.ply (UV seams merged, cut to what a range scanner sees: the ground truth), landmarks.json (the nine
 labels on the surface), landmarks.png (views with the landmarks drawn, to check them),
 README.md and the licence. The scan keeps its units; one translation along x puts its
 facial mid-plane, fitted by registering the mirrored face onto it, at x = 0.
@@ -114,14 +114,15 @@ def build(args) -> int:
     height = float(np.asarray(surface.vertices)[:, 1].max() - points["chin"][1])
     out = args.out
     write_textured_obj(out / "head.obj", scan, protect)
-    write_mesh(out / "scan.ply", surface, protect)
+    ground_truth = range_scan_surface(surface)
+    write_mesh(out / "scan.ply", ground_truth, protect)
     write_landmarks(out / "landmarks.json", Landmarks(points, "scan", height), protect)
     write_image(out / "landmarks.png", landmark_sheet(scan, surface, points, height), protect)
     with atomic_path(out / LICENCE, protect) as tmp:
         shutil.copyfile(source / LICENCE, tmp)
     write_text(out / "README.md", readme_text(scan, offset, points, height), protect)
     print(f"wrote {out}/: head.obj + head.mtl + head_texture.jpg ({len(scan.vertices)} vertices), "
-          f"scan.ply ({len(surface.vertices)} vertices), landmarks.json (head height "
+          f"scan.ply ({len(ground_truth.vertices)} vertices), landmarks.json (head height "
           f"{height:.3f}), landmarks.png, README.md, {LICENCE}; x shifted by {-offset:+.4f}")
     return 0
 
@@ -189,6 +190,39 @@ def merged_surface(scan: Scan) -> o3d.geometry.TriangleMesh:
         raise MeshError("LeePerrySmith.glb", "not a closed manifold once UV seams are merged")
     mesh.compute_vertex_normals()
     return mesh
+
+
+def range_scan_surface(surface: o3d.geometry.TriangleMesh, max_pitch_deg: float = 10.0,
+                       n_yaw: int = 180, n_pitch: int = 7) -> o3d.geometry.TriangleMesh:
+    """The part of the closed surface a cylindrical range scanner sees, as in the paper's
+    Cyberware ground truth: facets that some ray from outside, within `max_pitch_deg` of
+    horizontal, reaches. The eye sockets behind the closed lids and the inside of the
+    mouth and nostrils go; so does whatever is left disconnected from the head."""
+    V, F = np.asarray(surface.vertices), np.asarray(surface.triangles)
+    yaw, pitch = np.meshgrid(np.radians(np.arange(n_yaw) * 360.0 / n_yaw),
+                             np.radians(np.linspace(-max_pitch_deg, max_pitch_deg, n_pitch)))
+    yaw, pitch = yaw.ravel(), pitch.ravel()
+    directions = np.stack([np.sin(yaw) * np.cos(pitch), np.sin(pitch), np.cos(yaw) * np.cos(pitch)], 1)
+    centroids = V[F].mean(axis=1)
+    normals = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    facet, ray = np.nonzero(normals @ directions.T > 0.05)
+    lift = 1e-4 * np.linalg.norm(np.ptp(V, axis=0))
+    escapes = np.isinf(first_hits(raycasting_scene(surface), centroids[facet] + lift * normals[facet],
+                                  directions[ray]))
+    seen = np.bincount(facet, weights=escapes, minlength=len(F)) > 0
+    visible = o3d.geometry.TriangleMesh(surface)
+    visible.remove_triangles_by_mask(~seen)
+    while True:  # keep the head's component, and no vertex where two fans only touch
+        component, sizes, _ = visible.cluster_connected_triangles()
+        visible.remove_triangles_by_mask(np.asarray(component) != int(np.argmax(sizes)))
+        pinched = np.asarray(visible.get_non_manifold_vertices())
+        if len(pinched) == 0:
+            break
+        visible.remove_triangles_by_mask(np.isin(np.asarray(visible.triangles), pinched).any(axis=1))
+    visible.remove_unreferenced_vertices()
+    visible.compute_vertex_normals()
+    return visible
 
 
 def write_textured_obj(path: Path, scan: Scan, protect) -> None:
@@ -396,8 +430,11 @@ Built by `scripts/build_sample.py` from `LeePerrySmith.glb` and `Map-COL.jpg`:
 - `head.obj`, `head.mtl`, `head_texture.jpg`: the scan ({len(scan.vertices)} vertices,
   {len(scan.faces)} triangles) with `Map-COL.jpg` bound through its UVs (the glTF file
   names no texture); read it with `o3dface.io.read_mesh`.
-- `scan.ply`: the same surface with the vertices duplicated along UV seams merged, no
-  UVs: closed, manifold, outward oriented; the ground truth.
+- `scan.ply`: the ground truth: the same surface with the vertices duplicated along UV
+  seams merged, no UVs, outward oriented, cut to what a cylindrical range scanner sees
+  (facets reached by some ray from outside within 10 degrees of horizontal, as the
+  paper's Cyberware scans): the eye sockets behind the closed lids and the inside of the
+  mouth and nostrils are left out, since no photograph can see them.
 - `landmarks.json`: the nine labels on the surface, with `head_height` = top of the
   scan minus the chin's y ({height:.4f}).
 - `landmarks.png`: front and three-quarter views, zooms of the eyes and the mouth, and

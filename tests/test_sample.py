@@ -77,14 +77,35 @@ def test_labels_are_ordered_down_the_face_and_the_nose_points_forward(landmarks)
     assert p["nose_bridge"][2] < p["nose_tip"][2] - 0.05 * landmarks.head_height
 
 
-def test_scan_is_a_closed_outward_oriented_manifold(scan):
-    assert scan.is_edge_manifold(allow_boundary_edges=False)
+def test_scan_is_an_outward_oriented_manifold(scan):
+    assert scan.is_edge_manifold(allow_boundary_edges=True)
     assert scan.is_vertex_manifold()
     assert scan.is_orientable()
+    _, sizes, _ = scan.cluster_connected_triangles()
+    assert len(sizes) == 1
     V, F = np.asarray(scan.vertices), np.asarray(scan.triangles)
     signed_volume = np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6
     assert signed_volume > 0
     assert len(V) == len(np.unique(V, axis=0)), "UV-seam duplicates must be merged"
+
+
+def test_scan_face_holds_no_surface_hidden_from_every_camera(scan, landmarks):
+    """The ground truth is what a range scanner sees: inside the face region, under 1% of
+    the front-facing surface lies behind other surface seen from the front (the closed
+    scan's eye sockets and mouth made 12%)."""
+    p = landmarks.points
+    centre = (p["nose_tip"] + p["nose_bridge"]) / 2
+    radius = 1.1 * np.linalg.norm(p["right_eye_outer"] - p["left_eye_outer"])
+    o3d.utility.random.seed(0)
+    cloud = scan.sample_points_uniformly(100_000, use_triangle_normal=True)
+    P, N = np.asarray(cloud.points), np.asarray(cloud.normals)
+    face = P[(np.linalg.norm(P - centre, axis=1) < radius) & (N[:, 2] > 0)]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(scan))
+    top = P[:, 2].max() + 1.0
+    rays = np.hstack([face[:, :2], np.full((len(face), 1), top), np.tile([0.0, 0.0, -1.0], (len(face), 1))])
+    front_z = top - scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+    assert np.mean(front_z - face[:, 2] > 1e-3 * landmarks.head_height) < 0.01
 
 
 def test_scan_frame_puts_the_head_mid_plane_at_x0(scan, landmarks):
@@ -102,10 +123,11 @@ def test_textured_mesh_loads_with_its_texture_and_uvs(textured, scan):
     uvs = np.asarray(textured.triangle_uvs)
     assert len(uvs) == 3 * len(textured.triangles)
     assert uvs.min() >= 0.0 and uvs.max() <= 1.0
-    # the same surface as scan.ply, vertex positions included
-    assert len(textured.triangles) == len(scan.triangles)
-    assert np.allclose(np.unique(np.round(np.asarray(textured.vertices), 5), axis=0),
-                       np.unique(np.round(np.asarray(scan.vertices), 5), axis=0), atol=1e-5)
+    # scan.ply is the visible part of the same surface: every vertex of it is a vertex of the OBJ
+    tree = o3d.geometry.KDTreeFlann(o3d.geometry.PointCloud(textured.vertices))
+    gaps = [tree.search_knn_vector_3d(v, 1)[2][0] for v in np.asarray(scan.vertices)[::25]]
+    assert max(gaps) < 1e-10
+    assert 0.6 * len(textured.triangles) < len(scan.triangles) < len(textured.triangles)
 
 
 def surface_colour(mesh, xy) -> np.ndarray:
