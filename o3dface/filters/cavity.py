@@ -15,6 +15,9 @@ sight line t-c does not pierce the cavity's facets. Facets that would break (a) 
 are left out, so the cavity shrinks to the part that t sees; t is rejected when even
 that folds. The plain cavity (`modified=False`) joins t to the whole Delaunay cavity.
 
+Vertices named `fixed` (the labelled ones, already on S1) never move: a point that would
+move one, or merge with one, is rejected (`rejected_fixed`).
+
 Order *(our reading)*: all moves first, as one batched spring solve against the input
 mesh, then the insertions one by one in input order, each a local update of a working
 copy; a point within r of a vertex inserted before it moves that vertex instead.
@@ -66,6 +69,7 @@ class CavityReport:
     rejected_far: int            # distance(t, mesh) >= tau
     rejected_curvature: int      # radius-edge ratio threshold
     rejected_visibility: int     # modified cavity: a fan facet would still fold
+    rejected_fixed: int          # would move a fixed vertex
     mean_cavity_size: float
     seconds: float
     points_per_second: float
@@ -74,34 +78,40 @@ class CavityReport:
 
 
 def insert_points(mesh: o3d.geometry.TriangleMesh, points: np.ndarray, *,
-                  params: CavityParams = CavityParams()):
-    """Move or insert the (n, 3) points S2 (mesh units) into `mesh`. Returns (new mesh,
-    CavityReport); the input mesh is not modified."""
+                  params: CavityParams = CavityParams(), fixed=()):
+    """Move or insert the (n, 3) points S2 (mesh units) into `mesh`, never moving the
+    vertex indices `fixed`. Returns (new mesh, CavityReport); the input mesh is not
+    modified."""
     start = time.perf_counter()
     vertices, triangles = mesh_arrays(mesh)
     points = _check_points(points)
+    pinned = np.zeros(len(vertices) + len(points), bool)
+    pinned[np.asarray(fixed, dtype=np.int64)] = True
     edge = unique_edges(triangles)
     scale = float(np.linalg.norm(vertices[edge[:, 0]] - vertices[edge[:, 1]], axis=1).mean())
     radius, tau = params.move_radius * scale, params.max_distance * scale
     nearest, distance = _nearest_vertices(vertices, points)
-    move = distance < radius
+    near = distance < radius
+    move = near & ~pinned[nearest]
     if move.any():
-        vertices = _spring_moves(vertices, triangles, nearest[move], points[move], params)
+        vertices = _spring_moves(vertices, triangles, nearest[move], points[move],
+                                 np.flatnonzero(pinned[:len(vertices)]), params)
     triangle_ids, surface_distance = _closest_triangles(vertices, triangles, points)
-    candidates = np.flatnonzero(~move & (surface_distance < tau))
+    candidates = np.flatnonzero(~near & (surface_distance < tau))
     work = WorkingMesh(vertices, triangles, spare=len(candidates))
     counts = {"moved": int(move.sum()), "inserted": 0, "face_splits": 0,
-              "rejected_curvature": 0, "rejected_visibility": 0, "cavity_total": 0}
+              "rejected_curvature": 0, "rejected_visibility": 0,
+              "rejected_fixed": int((near & ~move).sum()), "cavity_total": 0}
     for i in candidates.tolist():
-        _insert_one(work, points[i], int(triangle_ids[i]), radius, params, counts)
+        _insert_one(work, points[i], int(triangle_ids[i]), radius, params, counts, pinned)
     new_mesh = make_mesh(*work.result())
     seconds = time.perf_counter() - start
     return new_mesh, CavityReport(
         n_points=len(points), moved=counts["moved"], inserted=counts["inserted"],
-        face_splits=counts["face_splits"], rejected_far=int(len(points) - move.sum()
+        face_splits=counts["face_splits"], rejected_far=int(len(points) - near.sum()
                                                             - len(candidates)),
         rejected_curvature=counts["rejected_curvature"],
-        rejected_visibility=counts["rejected_visibility"],
+        rejected_visibility=counts["rejected_visibility"], rejected_fixed=counts["rejected_fixed"],
         mean_cavity_size=counts["cavity_total"] / max(counts["inserted"], 1),
         seconds=seconds, points_per_second=len(points) / max(seconds, 1e-9),
         quality_before=measure(mesh), quality_after=measure(new_mesh))
@@ -122,13 +132,16 @@ def _nearest_vertices(vertices: np.ndarray, points: np.ndarray) -> tuple[np.ndar
     return index.numpy().ravel().astype(np.int64), np.sqrt(d2.numpy().ravel())
 
 
-def _spring_moves(vertices, triangles, nearest, targets, params) -> np.ndarray:
-    """Move each vertex to the mean of the points that chose it, the rest with springs."""
+def _spring_moves(vertices, triangles, nearest, targets, fixed, params) -> np.ndarray:
+    """Move each vertex to the mean of the points that chose it, the rest with springs;
+    the `fixed` vertex indices stay where they are."""
     indices, inverse = np.unique(nearest, return_inverse=True)
     mean = np.zeros((len(indices), 3))
     np.add.at(mean, inverse, targets)
     mean /= np.bincount(inverse)[:, None]
-    return move_locally(vertices, triangles, indices, mean, params.springs)
+    handles = np.concatenate([indices, fixed])
+    return move_locally(vertices, triangles, handles, np.vstack([mean, vertices[fixed]]),
+                        params.springs)
 
 
 def _closest_triangles(vertices, triangles, points) -> tuple[np.ndarray, np.ndarray]:
@@ -143,13 +156,17 @@ def _closest_triangles(vertices, triangles, points) -> tuple[np.ndarray, np.ndar
 
 
 def _insert_one(work: WorkingMesh, t: np.ndarray, triangle: int, radius: float,
-                params: CavityParams, counts: dict) -> None:
-    """Algorithm 2 for one point t (3,): merge, insert or reject, updating `counts`."""
+                params: CavityParams, counts: dict, pinned: np.ndarray) -> None:
+    """Algorithm 2 for one point t (3,): merge, insert or reject, updating `counts`;
+    vertices `pinned` ((n,) bool) never move."""
     f0, p = work.locate(t, triangle)
     corners = work.triangles[f0]
     gaps = np.linalg.norm(work.vertices[corners] - t, axis=1)
     if gaps.min() < radius:
         k = int(corners[np.argmin(gaps)])
+        if pinned[k]:
+            counts["rejected_fixed"] += 1
+            return
         work.move_vertex(k, 0.5 * (work.vertices[k] + t), f0)
         counts["moved"] += 1
         return

@@ -8,12 +8,13 @@ shortest edge of those a flip cannot fix (needles). The smoothing moves each int
 vertex towards the centroid of its neighbours but keeps it on its one-ring: the target
 is mapped to its closest point on the vertex's own facets, i.e. expressed in barycentric
 coordinates of one of them, so the surface does not shrink; flips after each sweep keep
-the triangulation Delaunay.
+the triangulation Delaunay. Vertices named `fixed` (the labelled ones) neither move nor
+go away; the report's `vertex_map` follows every input vertex to its output index.
 """
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import open3d as o3d
@@ -44,31 +45,38 @@ class ImproveParams:
 
 @dataclass(frozen=True)
 class ImproveReport:
+    """vertex_map: (n_in,) int64 output index of each input vertex, -1 if collapsed away."""
     flips: int
     collapses: int
+    vertex_map: np.ndarray = field(repr=False)
     seconds: float
     quality_before: QualityReport
     quality_after: QualityReport
 
 
-def improve_mesh(mesh: o3d.geometry.TriangleMesh, *, params: ImproveParams = ImproveParams()):
-    """Remove skinny facets and smooth (module docstring). Returns (mesh, ImproveReport)."""
+def improve_mesh(mesh: o3d.geometry.TriangleMesh, *, params: ImproveParams = ImproveParams(),
+                 fixed=()):
+    """Remove skinny facets and smooth (module docstring), never moving or removing the
+    vertex indices `fixed`. Returns (mesh, ImproveReport)."""
     start = time.perf_counter()
     vertices, triangles = mesh_arrays(mesh)
+    pinned = np.zeros(len(vertices), bool)
+    pinned[np.asarray(fixed, dtype=np.int64)] = True
     flips = collapses = 0
     for _ in range(params.rounds):
         triangles, n = flip_to_delaunay(vertices, triangles, params.flip_max_dihedral_deg)
         flips += n
-        vertices, triangles, n = collapse_needles(vertices, triangles, params.max_radius_edge_ratio)
+        vertices, triangles, n = collapse_needles(vertices, triangles, params.max_radius_edge_ratio,
+                                                   pinned)
         collapses += n
-        vertices = smooth_on_one_rings(vertices, triangles, params.smoothing_step)
+        vertices = smooth_on_one_rings(vertices, triangles, params.smoothing_step, pinned)
     triangles, n = flip_to_delaunay(vertices, triangles, params.flip_max_dihedral_deg)
     flips += n
     used = np.unique(triangles)
     renumber = np.full(len(vertices), -1)
     renumber[used] = np.arange(len(used))
     new_mesh = make_mesh(vertices[used], renumber[triangles])
-    return new_mesh, ImproveReport(flips=flips, collapses=collapses,
+    return new_mesh, ImproveReport(flips=flips, collapses=collapses, vertex_map=renumber,
                                    seconds=time.perf_counter() - start,
                                    quality_before=measure(mesh), quality_after=measure(new_mesh))
 
@@ -103,12 +111,14 @@ def flip_to_delaunay(vertices, triangles, max_dihedral_deg: float, sweeps: int =
     return triangles, total
 
 
-def collapse_needles(vertices, triangles, max_ratio: float):
+def collapse_needles(vertices, triangles, max_ratio: float, fixed: np.ndarray | None = None):
     """Collapse the shortest edge of each facet above `max_ratio` whose shortest edge is
     much shorter than its others (a needle), when the link condition holds, both ends are
-    interior and no neighbouring facet folds. Returns (vertices, triangles, count)."""
+    interior, at most one is `fixed` ((n,) bool; the edge then collapses onto it), and no
+    neighbouring facet folds. Returns (vertices, triangles, count)."""
     ratio = radius_edge_ratios(vertices, triangles)
     edges, edge_of, counts = edge_faces(triangles)
+    fixed = np.zeros(len(vertices), bool) if fixed is None else fixed
     border = np.zeros(len(vertices), bool)
     border[edges[counts == 1].ravel()] = True
     adjacency = _adjacency(edges, len(vertices))
@@ -123,12 +133,14 @@ def collapse_needles(vertices, triangles, max_ratio: float):
         lengths = np.linalg.norm(corners[[1, 2, 0]] - corners, axis=1)
         k = int(np.argmin(lengths))
         u, w = int(triangles[f, k]), int(triangles[f, (k + 1) % 3])
-        if touched[u] or touched[w] or border[u] or border[w]:
+        if fixed[w]:
+            u, w = w, u
+        if touched[u] or touched[w] or border[u] or border[w] or fixed[w]:
             continue
         common = adjacency[u].multiply(adjacency[w]).nnz
         if common != 2:
             continue
-        merged = 0.5 * (vertices[u] + vertices[w])
+        merged = vertices[u].copy() if fixed[u] else 0.5 * (vertices[u] + vertices[w])
         if not _collapse_keeps_normals(vertices, triangles, alive, u, w, merged):
             continue
         touched[adjacency[u].indices] = touched[adjacency[w].indices] = True
@@ -140,12 +152,13 @@ def collapse_needles(vertices, triangles, max_ratio: float):
     return vertices, triangles[alive], count
 
 
-def smooth_on_one_rings(vertices, triangles, step: float) -> np.ndarray:
-    """Move each interior vertex `step` of the way to its neighbours' centroid, mapped to
-    the closest point on its own facets; moves that would flip a facet are undone."""
+def smooth_on_one_rings(vertices, triangles, step: float, fixed: np.ndarray | None = None) -> np.ndarray:
+    """Move each interior vertex not `fixed` ((n,) bool) `step` of the way to its
+    neighbours' centroid, mapped to the closest point on its own facets; moves that would
+    flip a facet are undone."""
     edges, _, counts = edge_faces(triangles)
     n = len(vertices)
-    border = np.zeros(n, bool)
+    border = np.zeros(n, bool) if fixed is None else fixed.copy()
     border[edges[counts == 1].ravel()] = True
     adjacency = _adjacency(edges, n)
     degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1)

@@ -1,0 +1,138 @@
+"""Deform the generic head onto the face points S1 (labelled) and S2 (unlabelled): the five
+steps of Section 3 of the paper chained, in the head frame.
+
+S1 and S2 arrive in any frame (the reconstruction's metric frame: any rotation, scale
+and translation). The similarity that best maps the generic head's labelled vertices
+onto S1 (Umeyama) gives the head frame; its inverse brings S1 and S2 into it, where the
+bands are horizontal and the extents run along the head's axes. There the filters run
+in order: global scaling -> local scaling (4 bands) -> coarse springs (S1 as handles) ->
+fine deformation (S2: move, insert with the modified Delaunay cavity, or reject) ->
+mesh improvement (the labelled vertices kept fixed). The result is mapped back into the
+frame of S1; the report keeps that head-frame similarity (the texture stage needs the
+head's axes) and every filter's report.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+import open3d as o3d
+
+from .errors import InputError
+from .filters.cavity import CavityParams, CavityReport, insert_points
+from .filters.improve import ImproveParams, ImproveReport, improve_mesh
+from .filters.quality import make_mesh, mesh_arrays
+from .filters.scale import GlobalScaleParams, ScaleReport, scale_global, scale_local
+from .filters.springs import SpringParams, SpringReport, spring_deform
+from .head import GenericHead
+from .transforms import Similarity, fit_similarity
+
+
+def _fine_defaults() -> CavityParams:
+    """r = 1 mean edge: a point moves its nearest vertex, and 10 rings follow with the
+    springs, unless it falls in a facet far from every corner, where it is inserted;
+    tau = 2 edges. Measured (scripts/deform_demo.py): moving with wide spring support
+    follows the target more closely than a tent around an inserted point."""
+    return CavityParams(move_radius=1.0, max_distance=2.0, springs=SpringParams(rings=10))
+
+
+@dataclass(frozen=True)
+class DeformParams:
+    """One parameter object per step. The fine-step and improvement defaults were
+    chosen by measuring the face region's RMS distance on ICT identity heads and the
+    sample scan (9 S1 + 300 / 3,000 S2 points with noise; `scripts/deform_demo.py`):
+    3 improvement rounds, as more smoothing draws the surface off S2."""
+    global_scale: GlobalScaleParams = field(default_factory=GlobalScaleParams)
+    local_scale: bool = True
+    springs: SpringParams = field(default_factory=SpringParams)
+    cavity: CavityParams = field(default_factory=_fine_defaults)
+    improve: ImproveParams = field(default_factory=lambda: ImproveParams(rounds=3))
+
+
+@dataclass(frozen=True)
+class DeformReport:
+    """What each step did. head_frame maps head-frame coordinates (Y up, +Z out of the
+    face, generic-head units) into the frame of S1, the output's frame; `labels` gives
+    the output vertex of each label; `seconds` per step and in total."""
+    head_frame: Similarity
+    labels: dict[str, int]
+    global_scale: ScaleReport
+    local_scale: ScaleReport | None
+    springs: SpringReport
+    cavity: CavityReport
+    improve: ImproveReport
+    seconds: dict[str, float]
+
+    def summary(self) -> dict:
+        """The counts and quality a log or report.json shows."""
+        c, q0, q1 = self.cavity, self.global_scale.quality_before, self.improve.quality_after
+        return {"head_frame": self.head_frame.as_dict(),
+                "s2": {"points": c.n_points, "moved": c.moved, "inserted": c.inserted,
+                       "face_splits": c.face_splits, "rejected_far": c.rejected_far,
+                       "rejected_curvature": c.rejected_curvature,
+                       "rejected_visibility": c.rejected_visibility,
+                       "rejected_fixed": c.rejected_fixed},
+                "improve": {"flips": self.improve.flips, "collapses": self.improve.collapses},
+                "quality_before": vars(q0), "quality_after": vars(q1), "seconds": self.seconds}
+
+
+def deform(generic: GenericHead, s1: Mapping[str, np.ndarray], s2: np.ndarray, *,
+           params: DeformParams = DeformParams()) -> tuple[o3d.geometry.TriangleMesh, DeformReport]:
+    """Deform `generic` onto S1 (label -> (3,) point) and S2 ((n, 3) points), both in
+    one frame of any pose and scale. Returns the deformed mesh in that frame and the
+    DeformReport. The generic head is not modified."""
+    start = time.perf_counter()
+    names, s1_points, s2 = _check_inputs(generic, s1, s2)
+    index = np.array([generic.labels[name] for name in names], dtype=np.int64)
+    head_frame = fit_similarity(np.asarray(generic.mesh.vertices)[index], s1_points)
+    to_head = head_frame.inverse()
+    s1_head = dict(zip(names, to_head.apply(s1_points)))
+    seconds = {}
+    mesh, global_report = _timed(seconds, "global_scale", scale_global, generic.mesh,
+                                 generic.labels, s1_head, params=params.global_scale)
+    local_report = None
+    if params.local_scale:
+        mesh, local_report = _timed(seconds, "local_scale", scale_local, mesh, generic.labels, s1_head)
+    mesh, spring_report = _timed(seconds, "springs", spring_deform, mesh, index,
+                                 to_head.apply(s1_points), params=params.springs)
+    mesh, cavity_report = _timed(seconds, "cavity", insert_points, mesh, to_head.apply(s2),
+                                 params=params.cavity, fixed=index)
+    mesh, improve_report = _timed(seconds, "improve", improve_mesh, mesh, params=params.improve,
+                                  fixed=index)
+    labels = {name: int(improve_report.vertex_map[i]) for name, i in zip(names, index)}
+    vertices, triangles = mesh_arrays(mesh)
+    seconds["total"] = time.perf_counter() - start
+    return make_mesh(head_frame.apply(vertices), triangles), DeformReport(
+        head_frame, labels, global_report, local_report, spring_report, cavity_report,
+        improve_report, seconds)
+
+
+def _timed(seconds: dict, step: str, function, *args, **kwargs):
+    begin = time.perf_counter()
+    result = function(*args, **kwargs)
+    seconds[step] = time.perf_counter() - begin
+    return result
+
+
+def _check_inputs(generic: GenericHead, s1, s2) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """The labels shared by S1 and the head (>= 3), their (k, 3) points, and S2 (n, 3)."""
+    if not isinstance(s1, Mapping):
+        raise InputError("s1", "must map each label to a (3,) point")
+    names = [name for name in generic.labels if name in s1]
+    unknown = sorted(set(s1) - set(generic.labels))
+    if unknown:
+        raise InputError("s1", f"labels the generic head lacks: {', '.join(unknown)}")
+    if len(names) < 3:
+        raise InputError("s1", f"need at least 3 labelled points, got {len(names)}")
+    try:
+        points = np.array([np.asarray(s1[name], dtype=np.float64).reshape(3) for name in names])
+    except (TypeError, ValueError):
+        raise InputError("s1", "every labelled point must be 3 numbers") from None
+    s2 = np.asarray(s2, dtype=np.float64)
+    if s2.ndim != 2 or s2.shape[1] != 3:
+        raise InputError("s2", f"must be an (n, 3) array, got shape {s2.shape}")
+    if not (np.all(np.isfinite(points)) and np.all(np.isfinite(s2))):
+        raise InputError("s1/s2", "points must be finite")
+    return names, points, s2
