@@ -366,10 +366,16 @@ def _drop_empty_textures(mesh: o3d.geometry.TriangleMesh) -> None:
 
 
 def write_mesh(path: str | Path, mesh: o3d.geometry.TriangleMesh, protect=()) -> Path:
-    """Write a mesh atomically; OBJ writes its .mtl and texture PNG beside it."""
+    """Write a mesh atomically; OBJ writes its .mtl and `<stem>_texture.png` beside it,
+    GLB embeds the texture."""
     path = Path(path)
     if path.suffix.lower() == ".obj":
         return _write_obj(path, mesh, protect)
+    if path.suffix.lower() == ".glb":
+        from .gltf import glb_bytes
+        with atomic_path(path, protect) as tmp:
+            tmp.write_bytes(glb_bytes(mesh))
+        return path
     with atomic_path(path, protect) as tmp:
         if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False):
             raise OutputError(f"{path}: the mesh could not be written")
@@ -384,9 +390,31 @@ def _write_obj(path: Path, mesh, protect) -> Path:
         if not o3d.io.write_triangle_mesh(str(staged), mesh, write_ascii=True):
             raise OutputError(f"{path}: the mesh could not be written")
         path.parent.mkdir(parents=True, exist_ok=True)
+        _name_textures(Path(tmpdir), path.stem)
         companions = sorted(p for p in Path(tmpdir).iterdir() if p != staged)
         for p in companions:
             refuse_overwrite(path.parent / p.name, protect)
             os.replace(p, path.parent / p.name)
         os.replace(staged, path)
     return path
+
+
+def _name_textures(folder: Path, stem: str) -> None:
+    """Open3D names textures `<stem>_<i>.png`: call a single one `<stem>_texture.png`."""
+    images = sorted(folder.glob(f"{stem}_*.png"))
+    mtl = folder / f"{stem}.mtl"
+    if len(images) != 1 or not mtl.exists():
+        return
+    images[0].rename(folder / f"{stem}_texture.png")
+    mtl.write_text(mtl.read_text().replace(images[0].name, f"{stem}_texture.png"))
+
+
+def write_point_cloud(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None, protect=()) -> Path:
+    """(n, 3) points (and (n, 3) colours in [0, 1]) -> a PLY point cloud, atomically."""
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float).reshape(-1, 3)))
+    if colors is not None:
+        cloud.colors = o3d.utility.Vector3dVector(np.asarray(colors, float))
+    with atomic_path(path, protect) as tmp:
+        if not o3d.io.write_point_cloud(str(tmp), cloud):
+            raise OutputError(f"{path}: the point cloud could not be written")
+    return Path(path)

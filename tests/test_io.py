@@ -227,7 +227,8 @@ def test_obj_writes_its_material_and_texture(tmp_path):
     mesh.triangle_material_ids = o3d.utility.IntVector(np.zeros(len(mesh.triangles), np.int32))
     io.write_mesh(tmp_path / "head.obj", mesh)
     names = {p.name for p in tmp_path.iterdir()}
-    assert {"head.obj", "head.mtl"} <= names and any(n.endswith(".png") for n in names)
+    assert names == {"head.obj", "head.mtl", "head_texture.png"}
+    assert "map_Kd head_texture.png" in (tmp_path / "head.mtl").read_text()
     assert not [n for n in names if n.startswith(".")], "temporary files left behind"
     back = io.read_mesh(tmp_path / "head.obj")
     assert len(back.triangles) == 12 and back.has_textures()
@@ -252,3 +253,26 @@ def test_failed_write_leaves_no_partial_file(tmp_path):
         io.write_json(target, {"bad": float("nan")})
     assert target.read_text() == "previous result"
     assert [p.name for p in tmp_path.iterdir()] == ["cameras.json"]
+
+
+def test_glb_carries_geometry_uvs_and_texture(tmp_path):
+    mesh = o3d.geometry.TriangleMesh.create_box(create_uv_map=True)
+    texture = np.zeros((8, 8, 3), np.uint8)
+    texture[0] = 255  # Open3D's bottom row
+    mesh.textures = [o3d.geometry.Image(texture)]
+    mesh.triangle_material_ids = o3d.utility.IntVector(np.zeros(len(mesh.triangles), np.int32))
+    io.write_mesh(tmp_path / "head.glb", mesh)
+    back = o3d.io.read_triangle_mesh(str(tmp_path / "head.glb"))
+    assert len(back.triangles) == 12 and back.has_triangle_uvs()
+    np.testing.assert_allclose(np.unique(np.asarray(back.vertices), axis=0),
+                               np.unique(np.asarray(mesh.vertices), axis=0), atol=1e-6)
+    held = [np.asarray(t) for t in back.textures if not t.is_empty()][0]
+    assert held[0].min() == 255 and held[-1].max() == 0  # same layout after the round trip
+    corner_uv = {tuple(np.round(uv, 5)) for uv in np.asarray(back.triangle_uvs)}
+    assert corner_uv == {tuple(np.round(uv, 5)) for uv in np.asarray(mesh.triangle_uvs)}
+
+
+def test_point_cloud_is_written_atomically(tmp_path):
+    points = np.arange(12.0).reshape(4, 3)
+    io.write_point_cloud(tmp_path / "s2.ply", points)
+    np.testing.assert_allclose(np.asarray(o3d.io.read_point_cloud(str(tmp_path / "s2.ply")).points), points)
