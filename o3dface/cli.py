@@ -9,6 +9,8 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from .errors import InputError, OutputError
 
 
@@ -36,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="o3dface", description="Textured 3D heads from a few uncalibrated photographs.")
     commands = parser.add_subparsers(title="commands", required=True, metavar="COMMAND", parser_class=_Parser)
-    for add in (add_demo, add_synth, add_render):
+    for add in (add_demo, add_reconstruct, add_calibrate, add_evaluate, add_synth, add_render):
         add(commands)
     return parser
 
@@ -45,27 +47,141 @@ def build_parser() -> argparse.ArgumentParser:
 def add_demo(commands) -> None:
     p = commands.add_parser("demo", help="the whole job on the bundled sample subject",
                             description="Render the bundled sample's views (9 over +-40 degrees, 1024x1024, "
-                                        "0.5 px click noise) and snapshots of the subject into --out.")
+                                        "0.5 px click noise), reconstruct the head from the images alone, "
+                                        "evaluate it against the scan and print Table 1.")
     p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default: demo_out)")
     p.add_argument("--size", default="1024x1024", help="image size WxH in pixels (default: 1024x1024)")
+    p.add_argument("--generic", default="dense", help="generic head: coarse or dense (default: dense)")
     p.set_defaults(run=run_demo)
 
 
 def run_demo(args) -> int:
-    from .render import SnapshotParams, snapshots
+    from .evaluate import table1
     from .synth import SynthParams, load_subject, make_dataset
-    say = lambda m: print(m, file=sys.stderr, flush=True)
-    subject = load_subject("sample")
-    params = SynthParams(views=9, yaw_deg=40.0, noise_px=0.5, size=parse_size(args.size), seed=0)
-    say(f"[1/2] rendering {params.views} views of {subject.name} into {args.out / 'dataset'}")
-    written = make_dataset(subject, args.out / "dataset", params, progress=say)
-    say("[2/2] snapshots of the subject")
-    shots = snapshots(subject.mesh, args.out / "snapshots", SnapshotParams(size=(640, 640)))
-    for what, path in written.items():
-        print(f"{what}: {path}")
-    for path in shots:
-        print(f"snapshot: {path}")
+    dataset, recon, evaluation = args.out / "dataset", args.out / "reconstruction", args.out / "evaluation"
+    say("[demo] rendering the sample subject's views")
+    make_dataset(load_subject("sample"), dataset,
+                 SynthParams(views=9, yaw_deg=40.0, noise_px=0.5, size=parse_size(args.size), seed=0), progress=say)
+    say("[demo] reconstructing from the images and clicks alone")
+    written = _reconstruct(dataset, dataset / "features.json", args.generic, recon, resume=False)
+    say("[demo] evaluating against the scan")
+    result, pictures = _evaluate(recon / "head.ply", recon / "landmarks.json", dataset / "scan.ply",
+                                 dataset / "landmarks.json", evaluation)
+    print(table1(result))
+    for path in (*written.values(), *pictures.values()):
+        print(f"wrote {path}")
     return 0
+
+
+# ---------------------------------------------------------------- reconstruct
+def add_reconstruct(commands) -> None:
+    p = commands.add_parser("reconstruct", help="a textured head from uncalibrated photographs",
+                            description="Self-calibrate the camera from the photographs in DIR (or DIR/images), "
+                                        "reconstruct S1 and S2, deform the generic head and texture it; write "
+                                        "head.obj/.ply/.glb, cameras.json, points, report.json and snapshots.")
+    p.add_argument("dir", type=Path, help="folder of photographs (or holding images/)")
+    p.add_argument("--features", type=Path, help="features.json with the clicks (default: DIR/features.json)")
+    p.add_argument("--generic", default="dense", help="generic head: coarse, dense or a mesh path (default: dense)")
+    p.add_argument("--out", required=True, type=Path, help="output folder (not inside DIR)")
+    p.add_argument("--resume", action="store_true", help="reuse the stages a previous run into --out finished")
+    p.set_defaults(run=run_reconstruct)
+
+
+def run_reconstruct(args) -> int:
+    written = _reconstruct(args.dir, args.features or args.dir / "features.json", args.generic, args.out, args.resume)
+    for path in written.values():
+        print(f"wrote {path}")
+    return 0
+
+
+def _reconstruct(folder: Path, features: Path, generic: str, out: Path, resume: bool) -> dict:
+    from .io import refuse_overwrite
+    from .pipeline import reconstruct, write_outputs
+    protect = (folder, features)
+    refuse_overwrite(out, protect)
+    images = folder / "images" if (folder / "images").is_dir() else folder
+    result = reconstruct(images, features, generic, cache_dir=out / ".stages", resume=resume, progress=say)
+    return write_outputs(result, out, protect)
+
+
+# ---------------------------------------------------------------- calibrate
+def add_calibrate(commands) -> None:
+    p = commands.add_parser("calibrate", help="self-calibrate the camera from photographs",
+                            description="Features, projective reconstruction, self-calibration and bundle "
+                                        "adjustment; writes cameras.json (DESIGN.md schema) and points.ply beside it.")
+    p.add_argument("dir", type=Path, help="folder of photographs (or holding images/)")
+    p.add_argument("--features", type=Path, help="features.json with the clicks (default: DIR/features.json)")
+    p.add_argument("--out", required=True, type=Path, help="cameras.json to write (not inside DIR)")
+    p.add_argument("--colmap", action="store_true", help="also run pycolmap on the images and compare")
+    p.set_defaults(run=run_calibrate)
+
+
+def run_calibrate(args) -> int:
+    from .calib.calibrate import calibrate
+    from .features import build_tracks
+    from .io import jsonable, read_features, refuse_overwrite, write_cameras, write_point_cloud
+    from .pipeline import _cameras, load_images
+    features = args.features or args.dir / "features.json"
+    protect = (args.dir, features)
+    refuse_overwrite(args.out, protect)
+    images = args.dir / "images" if (args.dir / "images").is_dir() else args.dir
+    photos = load_images(images)
+    size = next(iter(photos.values())).shape[1::-1]
+    clicks = read_features(features, image_size=tuple(size), views=list(photos))
+    tracks = build_tracks(photos, clicks)
+    calibration = calibrate(tracks.observations(), tuple(size))
+    cameras = _cameras(calibration, tracks.views, tuple(size))
+    if args.colmap:
+        from dataclasses import replace
+        from .calib.colmap import colmap_calibrate, compare
+        reference = colmap_calibrate(images, tracks.views)
+        cameras = replace(cameras, extra={**cameras.extra, "colmap": jsonable(compare(reference.cameras, cameras).summary())})
+    write_cameras(args.out, cameras, protect)
+    points = calibration.points[np.isfinite(calibration.points).all(axis=1)]
+    write_point_cloud(args.out.with_name("points.ply"), points, protect=protect)
+    print(f"K f = {cameras.K[0, 0]:.2f} px, principal point ({cameras.K[0, 2]:.1f}, {cameras.K[1, 2]:.1f}), "
+          f"{len(cameras.views)} views, {len(points)} points, reprojection RMSE {calibration.rmse:.3f} px")
+    print(f"wrote {args.out} and {args.out.with_name('points.ply')}")
+    return 0
+
+
+# ---------------------------------------------------------------- evaluate
+def add_evaluate(commands) -> None:
+    p = commands.add_parser("evaluate", help="accuracy of a model against a scan (Table 1)",
+                            description="Align MODEL to the scan (similarity from the labelled points, then a "
+                                        "rigid ICP on the face region, which flatters the error), normalise to "
+                                        "head height 2, and write Table 1's depth errors, surface distances, a "
+                                        "heat map, a histogram and a model-beside-scan sheet into --out.")
+    p.add_argument("model", type=Path, help="the model mesh (e.g. OUT/head.ply of reconstruct)")
+    p.add_argument("--model-landmarks", type=Path, help="the model's landmarks.json (default: beside MODEL)")
+    p.add_argument("--scan", required=True, type=Path, help="the ground-truth scan mesh")
+    p.add_argument("--landmarks", required=True, type=Path, help="the scan's landmarks.json")
+    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.set_defaults(run=run_evaluate)
+
+
+def run_evaluate(args) -> int:
+    from .evaluate import table1
+    result, pictures = _evaluate(args.model, args.model_landmarks or args.model.with_name("landmarks.json"),
+                                 args.scan, args.landmarks, args.out)
+    print(table1(result))
+    for path in pictures.values():
+        print(f"wrote {path}")
+    return 0
+
+
+def _evaluate(model_path: Path, model_landmarks: Path, scan_path: Path, scan_landmarks: Path, out: Path):
+    from .evaluate import evaluate, write_evaluation
+    from .io import read_landmarks, read_mesh
+    model, scan = read_mesh(model_path), read_mesh(scan_path)
+    model_lm, scan_lm = read_landmarks(model_landmarks), read_landmarks(scan_landmarks)
+    result = evaluate(model, model_lm.points, scan, scan_lm.points, scan_lm.head_height)
+    protect = (model_path, model_landmarks, scan_path, scan_landmarks)
+    return result, write_evaluation(result, model, scan, scan_lm.points, out, protect)
+
+
+def say(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
 
 
 # ---------------------------------------------------------------- synth

@@ -227,3 +227,36 @@ def reference_distances(sampled: o3d.geometry.TriangleMesh, target: o3d.geometry
     out = ms.get_hausdorff_distance(sampledmesh=0, targetmesh=1, samplenum=samples, sampleface=True,
                                     samplevert=False, maxdist=pymeshlab.PureValue(diag))
     return DistanceStats(out["RMS"], out["mean"], float("nan"), float("nan"), out["max"], int(out["n_samples"]))
+
+
+def write_evaluation(result: Evaluation, model: o3d.geometry.TriangleMesh, scan: o3d.geometry.TriangleMesh,
+                     scan_landmarks: dict[str, np.ndarray], out_dir, protect=(), vmax: float = 0.03) -> dict:
+    """evaluation.json, an error heat map on the model, a histogram of the scan-to-model
+    distances and the model-beside-scan sheet, in `out_dir`. Returns name -> path."""
+    from pathlib import Path
+
+    from .figures import comparison_sheet, heat_map, histogram
+    from .io import jsonable, write_json
+    out = Path(out_dir)
+    aligned = o3d.geometry.TriangleMesh(model)
+    aligned.vertices = o3d.utility.Vector3dVector(result.alignment.apply(np.asarray(model.vertices)))
+    centre, radius = face_region({k: np.asarray(v, float) for k, v in scan_landmarks.items()}, 1.0)
+    radius *= 1.6
+    plain = o3d.geometry.TriangleMesh(aligned.vertices, aligned.triangles)
+    return {"evaluation": write_json(out / "evaluation.json", jsonable(result.summary()), protect),
+            "heat_map": heat_map(plain, result.model_errors, vmax, centre, radius, out / "error_heat_map.png",
+                                 protect=protect),
+            "histogram": histogram(result.model_errors, out / "error_histogram.png",
+                                   "model-to-scan distance (normalised)", protect=protect),
+            "comparison": comparison_sheet(aligned, scan, centre, radius, out / "model_and_scan.png",
+                                           protect=protect)}
+
+
+def table1(result: Evaluation) -> str:
+    """Table 1's layout (mean |dz| per region) with the surface distances, as text."""
+    t, s2m, m2s = result.table, result.scan_to_model, result.model_to_scan
+    return "\n".join([
+        f"{'':14}{'Eyes':>8}{'Mouth':>8}{'Cheeks':>8}",
+        f"{'mean |dz|':14}{t['eyes']:8.4f}{t['mouth']:8.4f}{t['cheeks']:8.4f}",
+        f"face RMS scan->model {s2m.rms:.4f}, model->scan {m2s.rms:.4f}, median {s2m.median:.4f}, "
+        f"p95 {s2m.p95:.4f}, Hausdorff {result.hausdorff:.4f} (normalised, head height 2)"])

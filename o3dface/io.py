@@ -8,6 +8,7 @@ then a rename), so a killed run never leaves a half-written output.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -114,6 +115,29 @@ def write_text(path: str | Path, text: str, protect=()) -> Path:
 
 def write_json(path: str | Path, doc: Mapping, protect=()) -> Path:
     return write_text(path, json.dumps(doc, indent=1, allow_nan=False) + "\n", protect)
+
+
+def jsonable(value):
+    """Reports -> JSON-ready values: dataclasses and mappings to objects, arrays and
+    tuples to lists, numpy scalars to numbers, non-finite floats to null."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)
+                if f.repr}
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, (np.bool_, bool)):
+        return bool(value)
+    if isinstance(value, Path):
+        return str(value)
+    return value
 
 
 # ---------------------------------------------------------------- images

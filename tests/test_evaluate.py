@@ -107,3 +107,20 @@ def test_too_few_shared_labels_is_an_input_error():
     lm = landmarks(R_SCAN)
     with pytest.raises(InputError, match="share only 2 labelled points"):
         evaluate(scan, {k: lm[k] for k in LABELS[:2]}, scan, lm)
+
+
+def test_evaluation_is_written_with_its_pictures(tmp_path, result):
+    from o3dface.evaluate import table1, write_evaluation
+    from o3dface.io import read_image
+    scan_lm = landmarks(R_SCAN)
+    model = sphere(R_MODEL)
+    written = write_evaluation(result, model, sphere(R_SCAN), scan_lm, tmp_path)
+    assert set(written) == {"evaluation", "heat_map", "histogram", "comparison"}
+    doc = __import__("json").loads(written["evaluation"].read_text())
+    assert doc["scan_to_model"]["rms"] == pytest.approx(result.scan_to_model.rms)
+    heat = read_image(written["heat_map"])
+    assert heat.shape == (480 + 48, 3 * 480, 3)
+    sheet = read_image(written["comparison"])
+    assert sheet.shape[0] == 2 * 480 and sheet.shape[1] == 3 * 480
+    assert (sheet < 250).any(axis=2).mean() > 0.05, "the sheet shows the meshes"
+    assert "Eyes" in table1(result) and f"{result.scan_to_model.rms:.4f}" in table1(result)

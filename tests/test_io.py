@@ -276,3 +276,12 @@ def test_point_cloud_is_written_atomically(tmp_path):
     points = np.arange(12.0).reshape(4, 3)
     io.write_point_cloud(tmp_path / "s2.ply", points)
     np.testing.assert_allclose(np.asarray(o3d.io.read_point_cloud(str(tmp_path / "s2.ply")).points), points)
+
+
+def test_reports_become_json(tmp_path):
+    feats = io.Features((4, 4), {"chin": {"a.png": np.array([1.0, 2.0])}})
+    doc = io.jsonable({"f": feats, "n": np.int64(3), "x": float("nan"), "a": np.eye(2), "p": tmp_path})
+    io.write_json(tmp_path / "r.json", doc)
+    back = json.loads((tmp_path / "r.json").read_text())
+    assert back == {"f": {"size": [4, 4], "points": {"chin": {"a.png": [1.0, 2.0]}}}, "n": 3, "x": None,
+                    "a": [[1.0, 0.0], [0.0, 1.0]], "p": str(tmp_path)}

@@ -1,0 +1,95 @@
+"""Pictures that come with the numbers: model-and-scan sheets (the paper's figures 3
+and 5), error heat maps and histograms. Meshes are in the head frame (Y up, +Z out of
+the face); views are ray cast (exact, never stall) with Lambertian light.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from .io import write_image
+from .render import RenderParams, intrinsics, orbit_pose, raycast
+
+VIEWS = (("front", 0.0), ("three-quarter", 45.0), ("profile", 90.0))
+
+
+def view_row(mesh: o3d.geometry.TriangleMesh, centre: np.ndarray, radius: float,
+             size: int = 480, views=VIEWS) -> np.ndarray:
+    """(size, size * len(views), 3) float RGB: `mesh` lit from each of `views` (name, yaw
+    degrees), framing the sphere (`centre`, `radius`)."""
+    K = intrinsics((size, size))
+    distance = 1.15 * radius / np.sin(np.arctan(size / 2 / K[0, 0]))
+    tiles = []
+    for _, yaw in views:
+        R, t = orbit_pose(centre, distance, yaw)
+        tiles.append(raycast(mesh, K, R, t, RenderParams((size, size), lit=True)).color)
+    return np.hstack(tiles)
+
+
+def comparison_sheet(model: o3d.geometry.TriangleMesh, scan: o3d.geometry.TriangleMesh,
+                     centre: np.ndarray, radius: float, path: Path, size: int = 480, protect=()) -> Path:
+    """The model (top row) and the scan (bottom row) from the front, three-quarter and
+    profile, framed alike, labelled; written as PNG."""
+    rows = [_label(view_row(m, centre, radius, size), name) for m, name in ((model, "model"), (scan, "scan"))]
+    return write_image(path, np.vstack(rows), protect)
+
+
+def heat_map(mesh: o3d.geometry.TriangleMesh, errors: np.ndarray, vmax: float, centre: np.ndarray,
+             radius: float, path: Path, size: int = 480, protect=()) -> Path:
+    """`mesh` coloured by per-vertex `errors` (n,) from 0 (blue) to `vmax` (red) or more,
+    from the front, three-quarter and profile, with a colour bar; written as PNG."""
+    coloured = o3d.geometry.TriangleMesh(mesh.vertices, mesh.triangles)
+    coloured.vertex_colors = o3d.utility.Vector3dVector(_colour_map(errors / vmax))
+    row = view_row(coloured, centre, radius, size)
+    bar = _colour_bar(row.shape[1], vmax)
+    return write_image(path, np.vstack([row, bar]), protect)
+
+
+def histogram(values: np.ndarray, path: Path, label: str, bins: int = 40, size=(720, 400), protect=()) -> Path:
+    """A histogram of `values` (n,) with its axis labelled `label`, written as PNG."""
+    w, h = size
+    margin = 50
+    counts, edges = np.histogram(values, bins=bins, range=(0.0, float(np.percentile(values, 99.5)) or 1.0))
+    image = np.full((h, w, 3), 255, np.uint8)
+    plot_w, plot_h = w - 2 * margin, h - 2 * margin
+    bar_w = plot_w / bins
+    tops = (counts / max(counts.max(), 1) * plot_h).astype(int)
+    for i, top in enumerate(tops):
+        x0 = int(margin + i * bar_w)
+        cv2.rectangle(image, (x0, h - margin - top), (int(x0 + bar_w) - 1, h - margin), (70, 110, 200), -1)
+    cv2.line(image, (margin, h - margin), (w - margin, h - margin), (0, 0, 0), 1)
+    for frac in (0.0, 0.25, 0.5, 0.75, 1.0):
+        x = int(margin + frac * plot_w)
+        cv2.putText(image, f"{edges[0] + frac * (edges[-1] - edges[0]):.4f}", (x - 25, h - margin + 18),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    stats = f"{label}: n={len(values)}  RMS={np.sqrt(np.mean(values ** 2)):.4f}  median={np.median(values):.4f}"
+    cv2.putText(image, stats, (margin, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    return write_image(path, image, protect)
+
+
+def _colour_map(x: np.ndarray) -> np.ndarray:
+    """(n,) in [0, 1] (clipped) -> (n, 3) RGB in [0, 1], OpenCV's turbo map."""
+    levels = np.clip(np.rint(np.clip(x, 0.0, 1.0) * 255), 0, 255).astype(np.uint8)
+    bgr = cv2.applyColorMap(levels[:, None], cv2.COLORMAP_TURBO)[:, 0]
+    return bgr[:, ::-1] / 255.0
+
+
+def _colour_bar(width: int, vmax: float, height: int = 48) -> np.ndarray:
+    ramp = _colour_map(np.linspace(0.0, 1.0, width - 80))
+    bar = np.ones((height, width, 3))
+    bar[8:24, 40:width - 40] = ramp[None]
+    image = (bar * 255).astype(np.uint8)
+    for frac in (0.0, 0.5, 1.0):
+        x = int(40 + frac * (width - 80))
+        text = f"{frac * vmax:.3f}" + ("+" if frac == 1.0 else "")
+        cv2.putText(image, text, (x - 20, 42), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    return image / 255.0
+
+
+def _label(image: np.ndarray, text: str) -> np.ndarray:
+    out = (np.clip(image, 0, 1) * 255).astype(np.uint8)
+    cv2.putText(out, text, (12, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (0, 0, 0), 2, cv2.LINE_AA)
+    return out / 255.0

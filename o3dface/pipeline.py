@@ -1,0 +1,249 @@
+"""The end-to-end reconstruction (DESIGN.md): photographs and clicks -> a textured head.
+
+Stages, each reported with counts, residuals and timings:
+features (S1 refined, S2 matched into tracks) -> calibration (self-calibration and
+bundle adjustment, S1 and S2 in 3D) -> deformation (the generic head's five steps) ->
+texture (cylindrical, from the calibrated photos) -> outputs. With an output folder,
+each finished stage is kept in `OUT/.stages/`, keyed by a fingerprint of the inputs and
+parameters it depends on, so a re-run with `resume` starts after the last finished one.
+"""
+from __future__ import annotations
+
+import hashlib
+import pickle
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import open3d as o3d
+
+from .calib.calibrate import CalibrationParams, calibrate
+from .deform import DeformParams, deform
+from .errors import DegenerateInputError, InputError
+from .features import FeatureParams, build_tracks
+from .head import load_generic
+from .io import Cameras, Features, View, read_features, read_images
+from .texture import TextureParams, cylindrical_texture
+from .transforms import Similarity
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+STAGES = ("features", "calibration", "deformation", "texture")
+
+
+@dataclass(frozen=True)
+class ReconstructParams:
+    """generic: "coarse", "dense" or a mesh path; max_point_error_px: S2 points whose
+    reprojection error exceeds it are left out of the deformation."""
+    generic: str = "dense"
+    features: FeatureParams = field(default_factory=FeatureParams)
+    calibration: CalibrationParams = field(default_factory=CalibrationParams)
+    deform: DeformParams = field(default_factory=DeformParams)
+    texture: TextureParams = field(default_factory=TextureParams)
+    max_point_error_px: float = 2.0
+
+
+@dataclass
+class Result:
+    """A reconstruction, in its own metric frame (the one `cameras` describes): `mesh`
+    textured, `s1` label -> (3,), `s2` (n, 3), `landmarks` the mesh's labelled vertices,
+    `head_frame` head frame -> this frame, `report` per stage."""
+    mesh: o3d.geometry.TriangleMesh
+    cameras: Cameras
+    s1: dict[str, np.ndarray]
+    s2: np.ndarray
+    landmarks: dict[str, np.ndarray]
+    head_frame: Similarity
+    report: dict
+
+
+def reconstruct(images, features, generic: str | None = None, *,
+                params: ReconstructParams = ReconstructParams(), cache_dir: Path | None = None,
+                resume: bool = False, progress: Callable[[str], None] | None = None) -> Result:
+    """Reconstruct a textured head from `images` (a folder, a list of files, or a dict
+    name -> (h, w, 3) uint8) and `features` (a features.json path or Features)."""
+    say = progress or (lambda message: print(message, file=sys.stderr, flush=True))
+    if generic is not None:
+        params = ReconstructParams(generic, params.features, params.calibration, params.deform,
+                                   params.texture, params.max_point_error_px)
+    photos = load_images(images)
+    clicks = features if isinstance(features, Features) else read_features(
+        features, image_size=_size(photos), views=list(photos))
+    run = _StageRunner(cache_dir, resume, say, _fingerprint(photos, clicks))
+    tracks = run("features", (params.features,), lambda: build_tracks(photos, clicks, params=params.features),
+                 lambda t: t.summary())
+    calibration = run("calibration", (params.calibration,),
+                      lambda: calibrate(tracks.observations(), _size(photos), params=params.calibration),
+                      lambda c: f"K f={c.K[0, 0]:.1f} px, RMSE {c.rmse:.2f} px, {c.report.n_points} points")
+    cameras = _cameras(calibration, tracks.views, _size(photos))
+    s1, s2 = _points(calibration, tracks, params.max_point_error_px)
+    generic_head = load_generic(params.generic)
+    deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px),
+                   lambda: _deform(generic_head, s1, s2, params.deform),
+                   lambda d: f"{len(d[0])} vertices, {d[1].cavity.moved} moved, "
+                             f"{d[1].cavity.inserted} inserted, {d[1].cavity.n_points - d[1].cavity.moved - d[1].cavity.inserted} rejected")
+    vertices, triangles, deform_report = deformed
+    mesh = _mesh(vertices, triangles)
+    textured, texture_report = run("texture", (params.texture,),
+                                   lambda: _texture(mesh, cameras, photos, deform_report.head_frame, params.texture),
+                                   lambda t: f"{t[1].views_used} views, {t[1].texels_covered} texels seen")
+    report = {"stages": run.timings, "features": tracks.summary_dict(), "calibration": calibration.report,
+              "calibration_rmse_px": calibration.rmse, "s1_points": len(s1), "s2_points": len(s2),
+              "deformation": deform_report.summary(), "texture": texture_report}
+    landmarks = {k: vertices[i] for k, i in deform_report.labels.items()}
+    return Result(_textured_mesh(textured), cameras, s1, s2, landmarks, deform_report.head_frame, report)
+
+
+def load_images(images) -> dict[str, np.ndarray]:
+    """A folder, a list of image files or a dict name -> image -> {name: (h, w, 3) uint8}."""
+    if isinstance(images, dict):
+        return images
+    if isinstance(images, (str, Path)):
+        folder = Path(images)
+        if not folder.is_dir():
+            raise InputError(folder, "image folder not found")
+        images = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not images:
+            raise InputError(folder, f"holds no images ({', '.join(IMAGE_SUFFIXES)})")
+    photos = read_images(images)
+    if len(photos) < 3:
+        raise DegenerateInputError(Path(images[0]).parent, f"{len(photos)} image(s); self-calibration needs at least 3 views")
+    return photos
+
+
+def _size(photos: dict[str, np.ndarray]) -> tuple[int, int]:
+    h, w = next(iter(photos.values())).shape[:2]
+    return w, h
+
+
+def _cameras(calibration, views: list[str], size) -> Cameras:
+    extra = {"method": "self-calibration (absolute dual quadric, zero skew, unit aspect) + bundle adjustment",
+             "reprojection_rmse_px": float(calibration.rmse)}
+    return Cameras(size, calibration.K, {v: View(calibration.R[i], calibration.t[i]) for i, v in enumerate(views)}, extra)
+
+
+def _points(calibration, tracks, max_error_px: float) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """S1 label -> (3,) and S2 (n, 3) from the calibrated tracks, S2 filtered by error."""
+    X, err = calibration.points, calibration.point_errors
+    ok = np.isfinite(X).all(axis=1)
+    s1 = {label: X[i] for i, label in enumerate(tracks.labels) if label is not None and ok[i]}
+    unlabelled = np.array([label is None for label in tracks.labels])
+    keep = unlabelled & ok & (np.nan_to_num(err, nan=np.inf) <= max_error_px)
+    if len(s1) < 4:
+        raise DegenerateInputError("features", f"only {len(s1)} labelled points were reconstructed; need 4")
+    return s1, X[keep]
+
+
+def _deform(generic, s1, s2, params):
+    mesh, report = deform(generic, s1, s2, params=params)
+    return np.asarray(mesh.vertices).copy(), np.asarray(mesh.triangles).copy(), report
+
+
+def _texture(mesh, cameras, photos, head_frame, params):
+    textured, report = cylindrical_texture(mesh, cameras, photos, head_frame, params)
+    return _mesh_arrays(textured), report
+
+
+def _mesh(vertices, triangles) -> o3d.geometry.TriangleMesh:
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
+    mesh.compute_vertex_normals()
+    return mesh
+
+
+def _mesh_arrays(mesh) -> dict:
+    return {"vertices": np.asarray(mesh.vertices).copy(), "triangles": np.asarray(mesh.triangles).copy(),
+            "uvs": np.asarray(mesh.triangle_uvs).copy(), "texture": np.asarray(mesh.textures[0]).copy(),
+            "colors": np.asarray(mesh.vertex_colors).copy()}
+
+
+def _textured_mesh(arrays: dict) -> o3d.geometry.TriangleMesh:
+    mesh = _mesh(arrays["vertices"], arrays["triangles"])
+    mesh.triangle_uvs = o3d.utility.Vector2dVector(arrays["uvs"])
+    mesh.textures = [o3d.geometry.Image(np.ascontiguousarray(arrays["texture"]))]
+    mesh.triangle_material_ids = o3d.utility.IntVector(np.zeros(len(arrays["triangles"]), np.int32))
+    mesh.vertex_colors = o3d.utility.Vector3dVector(arrays["colors"])
+    return mesh
+
+
+def _fingerprint(photos: dict[str, np.ndarray], clicks: Features) -> str:
+    digest = hashlib.sha256()
+    for name in sorted(photos):
+        digest.update(name.encode())
+        digest.update(hashlib.sha256(photos[name].tobytes()).digest())
+    for label in sorted(clicks.points):
+        for view, xy in sorted(clicks.points[label].items()):
+            digest.update(f"{label}{view}{xy[0]:.6f},{xy[1]:.6f}".encode())
+    return digest.hexdigest()
+
+
+class _StageRunner:
+    """Runs stages in order with a progress line each; keeps their results in
+    `cache_dir` and, with `resume`, reuses those whose inputs have not changed."""
+
+    def __init__(self, cache_dir: Path | None, resume: bool, say, fingerprint: str):
+        self.cache_dir, self.resume, self.say = cache_dir, resume, say
+        self.key, self.timings = fingerprint, {}
+
+    def __call__(self, name: str, depends, compute, describe):
+        self.key = hashlib.sha256((self.key + name + repr(depends)).encode()).hexdigest()
+        number = f"[{STAGES.index(name) + 1}/{len(STAGES)}] {name}"
+        cached = self._load(name)
+        if cached is not None:
+            self.say(f"{number}: resumed from {self.cache_dir / (name + '.pkl')}")
+            self.timings[name] = {"seconds": 0.0, "resumed": True}
+            return cached
+        self.say(f"{number} ...")
+        start = time.perf_counter()
+        value = compute()
+        seconds = time.perf_counter() - start
+        self.timings[name] = {"seconds": seconds, "resumed": False}
+        self.say(f"{number}: {describe(value)} ({seconds:.1f} s)")
+        self._store(name, value)
+        return value
+
+    def _load(self, name: str):
+        path = None if self.cache_dir is None else self.cache_dir / f"{name}.pkl"
+        if not (self.resume and path is not None and path.is_file()):
+            return None
+        try:
+            key, value = pickle.loads(path.read_bytes())
+        except (pickle.UnpicklingError, EOFError, ValueError, AttributeError, ImportError):
+            return None
+        return value if key == self.key else None
+
+    def _store(self, name: str, value) -> None:
+        if self.cache_dir is None:
+            return
+        from .io import atomic_path
+        with atomic_path(self.cache_dir / f"{name}.pkl") as tmp:
+            tmp.write_bytes(pickle.dumps((self.key, value)))
+
+
+def write_outputs(result: Result, out: Path, protect=(), snapshot_size: int = 480) -> dict[str, Path]:
+    """Write every output of DESIGN.md into `out`, atomically, in the reconstruction's
+    frame: head.obj (+ .mtl, _texture.png), head.ply, head.glb, cameras.json,
+    points_s1.ply, points_s2.ply, landmarks.json (the labelled vertices), report.json,
+    snapshots/ (front, three-quarter, profile, textured and plain, in the head frame)."""
+    from .figures import view_row
+    from .io import (Landmarks, jsonable, write_cameras, write_image, write_json, write_landmarks,
+                     write_mesh, write_point_cloud)
+    out = Path(out)
+    written = {"obj": write_mesh(out / "head.obj", result.mesh, protect),
+               "ply": write_mesh(out / "head.ply", result.mesh, protect),
+               "glb": write_mesh(out / "head.glb", result.mesh, protect),
+               "cameras": write_cameras(out / "cameras.json", result.cameras, protect),
+               "points_s1": write_point_cloud(out / "points_s1.ply", np.array(list(result.s1.values())), protect=protect),
+               "points_s2": write_point_cloud(out / "points_s2.ply", result.s2.reshape(-1, 3), protect=protect),
+               "landmarks": write_landmarks(out / "landmarks.json", Landmarks(result.landmarks, "reconstruction"), protect)}
+    local = o3d.geometry.TriangleMesh(result.mesh)
+    local.vertices = o3d.utility.Vector3dVector(result.head_frame.inverse().apply(np.asarray(result.mesh.vertices)))
+    V = np.asarray(local.vertices)
+    centre, radius = (V.min(0) + V.max(0)) / 2, float(np.linalg.norm(V.max(0) - V.min(0)) / 2)
+    plain = o3d.geometry.TriangleMesh(local.vertices, local.triangles)
+    for name, mesh in (("textured", local), ("shape", plain)):
+        written[f"snapshot_{name}"] = write_image(out / "snapshots" / f"{name}.png",
+                                                  view_row(mesh, centre, radius, snapshot_size), protect)
+    written["report"] = write_json(out / "report.json", jsonable(result.report), protect)
+    return written
