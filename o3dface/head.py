@@ -16,7 +16,7 @@ import numpy as np
 import open3d as o3d
 
 from .errors import InputError, SchemaError
-from .io import read_mesh
+from .io import read_mesh, validate_surface
 from .labels import BAND_BOUNDARIES, LABELS
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets"
@@ -67,6 +67,7 @@ def load_generic(name: str | Path = "dense", labels: str | Path | None = None) -
                          f"{', '.join(GENERIC_NAMES)} or the path of a mesh file")
     labels_path = Path(labels) if labels is not None else mesh_path.with_suffix(".json")
     mesh = read_mesh(mesh_path)
+    validate_surface(mesh, mesh_path)
     vertex_labels, bands = read_head_labels(labels_path, len(mesh.vertices))
     return GenericHead(mesh, vertex_labels, bands)
 

@@ -254,6 +254,10 @@ def read_features(path: str | Path, *, image_size: tuple[int, int] | None = None
             raise SchemaError(path, f"unknown label {label!r} (known: {', '.join(LABELS)})")
         if not isinstance(per_view, dict):
             raise SchemaError(path, f"features.{label}: expected an object view -> [x, y]")
+        if len(per_view) < 2:
+            where = f"in {', '.join(per_view)}" if per_view else "in no view"
+            raise SchemaError(path, f"label {label!r} is clicked {where} only; each label "
+                                    "needs clicks in two views or more (leave it out otherwise)")
         points[label] = {}
         for view, xy in per_view.items():
             where = f"features.{label}.{view}"
@@ -372,6 +376,29 @@ def validate_mesh(mesh: o3d.geometry.TriangleMesh, source) -> None:
         raise MeshError(source, f"{bad} vertices have non-finite coordinates")
     if F.min() < 0 or F.max() >= len(V):
         raise MeshError(source, f"triangle indices out of range [0, {len(V) - 1}]")
+
+
+def validate_surface(mesh: o3d.geometry.TriangleMesh, source) -> None:
+    """Raise MeshError (naming `source`) unless the mesh is a surface the deformation can
+    work on: no degenerate or duplicate triangles, edge- and vertex-manifold, oriented."""
+    F = np.asarray(mesh.triangles)
+    degenerate = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
+    V = np.asarray(mesh.vertices)
+    area = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    degenerate |= area <= 1e-12 * max(float(np.ptp(V, axis=0).max()) ** 2, 1e-300)
+    if degenerate.any():
+        raise MeshError(source, f"{int(degenerate.sum())} degenerate triangles (repeated or collinear corners)")
+    duplicates = len(F) - len(np.unique(np.sort(F, axis=1), axis=0))
+    if duplicates:
+        raise MeshError(source, f"{duplicates} duplicate triangles")
+    edges = len(mesh.get_non_manifold_edges(allow_boundary_edges=True))
+    if edges:
+        raise MeshError(source, f"{edges} non-manifold edges (shared by more than two triangles)")
+    if not mesh.is_vertex_manifold():
+        raise MeshError(source, "non-manifold vertices (triangle fans that only touch at a corner)")
+    directed = np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    if len(np.unique(directed, axis=0)) < len(directed):  # a consistent surface uses each directed edge once
+        raise MeshError(source, "triangles are not consistently oriented")
 
 
 def _drop_empty_textures(mesh: o3d.geometry.TriangleMesh) -> None:

@@ -134,7 +134,8 @@ def make_dataset(subject: Subject, out_dir: str | Path, params: SynthParams = Sy
             yaw = _view_yaws(params)[i]
             progress(f"view {i + 1}/{params.views} ({name}, yaw {yaw:+.1f} deg): "
                      f"{len(clicks)}/{len(LABELS)} labels visible")
-    features = Features(params.size, {label: per_view for label, per_view in points.items() if per_view})
+    # a label seen in one view only cannot be triangulated: features.json leaves it out
+    features = Features(params.size, {label: per_view for label, per_view in points.items() if len(per_view) >= 2})
     return {"images": out / "images",
             "cameras": write_cameras(out / "cameras.json", cameras, protect),
             "features": write_features(out / "features.json", features, protect),

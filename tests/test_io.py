@@ -18,7 +18,9 @@ def png(path: Path, w=32, h=24, seed=0) -> Path:
 
 
 def features_doc(**points):
-    return {"image_size": [32, 24], "features": points or {"nose_tip": {"a.png": [10.0, 12.0]}}}
+    """A features.json document; each label also gets a valid click in b.png."""
+    points = points or {"nose_tip": {"a.png": [10.0, 12.0]}}
+    return {"image_size": [32, 24], "features": {k: {**v, "b.png": [5.0, 5.0]} for k, v in points.items()}}
 
 
 def write_doc(path: Path, doc) -> Path:
@@ -70,8 +72,8 @@ def test_images_of_different_sizes_name_the_odd_one(tmp_path):
 
 # ------------------------------------------------------------------ features.json
 def test_features_round_trip(tmp_path):
-    feats = io.Features((32, 24), {"nose_tip": {"a.png": np.array([3.0, 4.5])},
-                                   "chin": {"b.png": np.array([0.0, 23.0])}})
+    feats = io.Features((32, 24), {"nose_tip": {"a.png": np.array([3.0, 4.5]), "b.png": np.array([1.0, 1.0])},
+                                   "chin": {"b.png": np.array([0.0, 23.0]), "a.png": np.array([2.0, 2.0])}})
     io.write_features(tmp_path / "f.json", feats)
     back = io.read_features(tmp_path / "f.json")
     assert back.size == (32, 24) and back.views() == ["a.png", "b.png"]
@@ -85,7 +87,8 @@ def test_features_round_trip(tmp_path):
     (features_doc(nose_tipp={"a.png": [1, 2]}), "unknown label 'nose_tipp'"),
     (features_doc(nose_tip={"a.png": [40, 2]}), "outside the 32x24 image"),
     (features_doc(nose_tip={"a.png": [-3, 2]}), "outside"),
-    ('{"image_size": [32, 24], "features": {"chin": {"a.png": [NaN, 2]}}}', "NaN is not a number"),
+    ('{"image_size": [32, 24], "features": {"chin": {"a.png": [NaN, 2], "b.png": [1, 1]}}}', "NaN is not a number"),
+    ({"image_size": [32, 24], "features": {"chin": {"a.png": [3, 2]}}}, "clicked in a.png only"),
     (features_doc(chin={"a.png": [1]}), "expected shape"),
     (features_doc(chin={"a.png": ["x", 1]}), "expected numbers"),
 ])
@@ -99,7 +102,7 @@ def test_bad_features_json_names_the_file(tmp_path, doc, problem):
 def test_features_check_views_and_image_size(tmp_path):
     path = write_doc(tmp_path / "f.json", features_doc())
     with pytest.raises(SchemaError, match="no such image"):
-        io.read_features(path, views=["b.png"])
+        io.read_features(path, views=["b.png", "c.png"])
     with pytest.raises(SchemaError, match="does not match the images"):
         io.read_features(path, image_size=(64, 48))
 

@@ -4,12 +4,13 @@ import json
 
 import cv2
 import numpy as np
+import open3d as o3d
 import pytest
 
 from o3dface.errors import InputError, OutputError
 from o3dface.io import read_cameras, read_features, read_image, read_landmarks, read_mesh
 from o3dface.render import RenderParams, raycast
-from o3dface.synth import SAMPLE_DIR, SynthParams, ict_subject, load_subject, make_dataset
+from o3dface.synth import SAMPLE_DIR, SynthParams, ict_subject, load_subject, make_dataset, visible_clicks
 
 PROFILE = SynthParams(views=3, yaw_deg=90.0, size=(256, 256))
 
@@ -52,10 +53,16 @@ def test_cameras_project_the_scan_onto_the_head_in_the_images(ict_dataset):
         assert to_head[pix[:, 1], pix[:, 0]].max() <= 1.0  # silhouette vertices may round outside
 
 
+def _seen(dataset, subject) -> dict[str, set[str]]:
+    """view -> the labels the depth test finds visible in it."""
+    cameras = read_cameras(dataset / "cameras.json")
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(subject.mesh))
+    return {view: set(visible_clicks(subject.landmarks, cameras, view, scene)) for view in cameras.views}
+
+
 def test_profile_views_omit_the_far_side_labels_and_keep_the_near_side(ict_dataset):
-    features = read_features(ict_dataset / "features.json")
-    seen = {view: {label for label, per_view in features.points.items() if view in per_view}
-            for view in ("view_00.png", "view_01.png", "view_02.png")}
+    seen = _seen(ict_dataset, ict_subject(3))
     assert {"left_eye_outer", "mouth_left"}.isdisjoint(seen["view_00.png"])  # camera on the subject's right
     assert {"right_eye_outer", "mouth_right"}.isdisjoint(seen["view_02.png"])
     assert {"right_eye_outer", "nose_bridge"} <= seen["view_00.png"]
@@ -66,15 +73,23 @@ def test_profile_views_omit_the_far_side_labels_and_keep_the_near_side(ict_datas
 def test_omitted_labels_are_behind_the_rendered_surface(ict_dataset):
     subject = ict_subject(3)
     cameras = read_cameras(ict_dataset / "cameras.json")
-    features = read_features(ict_dataset / "features.json")
+    seen = _seen(ict_dataset, subject)
     for name, view in cameras.views.items():
         depth = raycast(subject.mesh, cameras.K, view.R, view.t, RenderParams(PROFILE.size)).depth
         for label, X in subject.landmarks.points.items():
-            if name in features.points.get(label, {}):
+            if label in seen[name]:
                 continue
             col, row = np.rint(cameras.project(name, X[None])[0]).astype(int)
             nearest = depth[row - 1:row + 2, col - 1:col + 2].min()  # the occluder may cover part of the pixel
             assert nearest < X @ view.R[2] + view.t[2] - 0.3  # at least 3 mm in front of it
+
+
+def test_labels_seen_in_one_view_only_are_left_out(ict_dataset):
+    features = read_features(ict_dataset / "features.json")
+    seen = _seen(ict_dataset, ict_subject(3))
+    views_of = {label: {v for v, labels in seen.items() if label in labels} for label in set().union(*seen.values())}
+    assert {label for label, views in views_of.items() if len(views) >= 2} == set(features.points)
+    assert any(len(views) == 1 for views in views_of.values())
 
 
 def test_click_noise_has_the_asked_standard_deviation(tmp_path):
