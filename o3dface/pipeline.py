@@ -23,8 +23,9 @@ import open3d as o3d
 from .calib.calibrate import CalibrationParams, calibrate
 from .deform import DeformParams, deform
 from .errors import DegenerateInputError, InputError
-from .features import FeatureParams, build_tracks
+from .features import TrackParams, build_tracks
 from .head import load_generic
+from .labels import BAND_BOUNDARIES
 from .io import Cameras, Features, View, read_features, read_images
 from .texture import TextureParams, cylindrical_texture
 from .transforms import Similarity
@@ -38,7 +39,7 @@ class ReconstructParams:
     """generic: "coarse", "dense" or a mesh path; max_point_error_px: S2 points whose
     reprojection error exceeds it are left out of the deformation."""
     generic: str = "dense"
-    features: FeatureParams = field(default_factory=FeatureParams)
+    features: TrackParams = field(default_factory=TrackParams)
     calibration: CalibrationParams = field(default_factory=CalibrationParams)
     deform: DeformParams = field(default_factory=DeformParams)
     texture: TextureParams = field(default_factory=TextureParams)
@@ -71,15 +72,16 @@ def reconstruct(images, features, generic: str | None = None, *,
     photos = load_images(images)
     clicks = features if isinstance(features, Features) else read_features(
         features, image_size=_size(photos), views=list(photos))
+    _check_labels(clicks, features)
+    generic_head = load_generic(params.generic)
     run = _StageRunner(cache_dir, resume, say, _fingerprint(photos, clicks))
-    tracks = run("features", (params.features,), lambda: build_tracks(photos, clicks, params=params.features),
-                 lambda t: t.summary())
+    tracks = run("features", (params.features,), lambda: build_tracks(photos, clicks, params.features),
+                 _describe_tracks)
     calibration = run("calibration", (params.calibration,),
                       lambda: calibrate(tracks.observations(), _size(photos), params=params.calibration),
                       lambda c: f"K f={c.K[0, 0]:.1f} px, RMSE {c.rmse:.2f} px, {c.report.n_points} points")
     cameras = _cameras(calibration, tracks.views, _size(photos))
     s1, s2 = _points(calibration, tracks, params.max_point_error_px)
-    generic_head = load_generic(params.generic)
     deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px),
                    lambda: _deform(generic_head, s1, s2, params.deform),
                    lambda d: f"{len(d[0])} vertices, {d[1].cavity.moved} moved, "
@@ -89,7 +91,7 @@ def reconstruct(images, features, generic: str | None = None, *,
     textured, texture_report = run("texture", (params.texture,),
                                    lambda: _texture(mesh, cameras, photos, deform_report.head_frame, params.texture),
                                    lambda t: f"{t[1].views_used} views, {t[1].texels_covered} texels seen")
-    report = {"stages": run.timings, "features": tracks.summary_dict(), "calibration": calibration.report,
+    report = {"stages": run.timings, "features": tracks.report, "calibration": calibration.report,
               "calibration_rmse_px": calibration.rmse, "s1_points": len(s1), "s2_points": len(s2),
               "deformation": deform_report.summary(), "texture": texture_report}
     landmarks = {k: vertices[i] for k, i in deform_report.labels.items()}
@@ -111,6 +113,20 @@ def load_images(images) -> dict[str, np.ndarray]:
     if len(photos) < 3:
         raise DegenerateInputError(Path(images[0]).parent, f"{len(photos)} image(s); self-calibration needs at least 3 views")
     return photos
+
+
+def _describe_tracks(tracks) -> str:
+    s1 = sum(label is not None for label in tracks.labels)
+    return f"{s1} S1 labels, {len(tracks.labels) - s1} S2 tracks, {len(tracks.view)} sightings"
+
+
+def _check_labels(clicks: Features, source) -> None:
+    """The deformation needs every band-boundary label (eye corners, nose tip, mouth corners)."""
+    needed = [label for labels in BAND_BOUNDARIES.values() for label in labels]
+    missing = [label for label in needed if label not in clicks.points]
+    if missing:
+        raise InputError(source if not isinstance(source, Features) else "features",
+                         f"too few labels: {', '.join(missing)} missing (needed: {', '.join(needed)})")
 
 
 def _size(photos: dict[str, np.ndarray]) -> tuple[int, int]:
