@@ -83,9 +83,7 @@ def reconstruct(images, features, generic: str | None = None, *,
     cameras = _cameras(calibration, tracks.views, _size(photos))
     s1, s2 = _points(calibration, tracks, params.max_point_error_px)
     deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px),
-                   lambda: _deform(generic_head, s1, s2, params.deform),
-                   lambda d: f"{len(d[0])} vertices, {d[1].cavity.moved} moved, "
-                             f"{d[1].cavity.inserted} inserted, {d[1].cavity.n_points - d[1].cavity.moved - d[1].cavity.inserted} rejected")
+                   lambda: _deform(generic_head, s1, s2, params.deform), _describe_deformation)
     vertices, triangles, deform_report = deformed
     mesh = _mesh(vertices, triangles)
     textured, texture_report = run("texture", (params.texture,),
@@ -113,6 +111,13 @@ def load_images(images) -> dict[str, np.ndarray]:
     if len(photos) < 3:
         raise DegenerateInputError(Path(images[0]).parent, f"{len(photos)} image(s); self-calibration needs at least 3 views")
     return photos
+
+
+def _describe_deformation(deformed) -> str:
+    vertices, _, report = deformed
+    c = report.cavity
+    return (f"{len(vertices)} vertices; S2: {c.moved} moved, {c.inserted} inserted, "
+            f"{c.n_points - c.moved - c.inserted} rejected")
 
 
 def _describe_tracks(tracks) -> str:
