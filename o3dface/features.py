@@ -1,0 +1,433 @@
+"""Input points of the calibration (Section 3.1 of the paper): S1, the user's clicks
+on labelled features refined by normalised cross-correlation (NCC), and S2, Harris
+corners on the face matched between neighbouring views by NCC along the epipolar
+band with disparity consistency, chained into tracks across views.
+
+Views are taken in the order of their names, which must follow the head's turn
+(neighbouring names = neighbouring yaws), as `o3dface synth` writes them. Pixels
+follow DESIGN.md (OpenCV, origin at the top-left pixel's centre). Patch sizes and
+S2 distances are given for a 1024-pixel image and scaled with max(w, h) / 1024.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from .errors import InputError
+from .io import Features
+
+BASE_SIZE_PX = 1024.0
+
+
+@dataclass(frozen=True)
+class ClickParams:
+    """S1 refinement. mode: 'chain' (default): each view's click is matched into its
+    neighbour (NCC, search window of half-width `search_px` around the neighbour's
+    click); the measured displacements and the clicks are fused per label by least
+    squares, clicks weighted 1 / click_sigma_px², displacements 1 / match_sigma_px²;
+    'reference': the paper's literal reading, every view's click moved to the best
+    NCC match of the reference (middle) view's patch in the search window; 'none'
+    keeps the clicks. patch_px: side of the NCC patch (scaled with the image); the
+    search window and the sigmas are in the image's own pixels, as click noise is.
+    A match with NCC below min_ncc, or with its peak on the window's border, is not
+    used (the click is kept) and reported. Defaults chosen by measurement against
+    ground truth (synthetic datasets, 0.5 and 2 px click noise)."""
+    mode: str = "chain"
+    search_px: int = 6
+    patch_px: int = 17
+    min_ncc: float = 0.7
+    click_sigma_px: float = 0.7
+    match_sigma_px: float = 0.5
+    max_residual_px: float = 2.0
+
+    def check(self) -> None:
+        if self.mode not in ("chain", "reference", "none"):
+            raise InputError("ClickParams.mode", f"must be 'chain', 'reference' or 'none', got {self.mode!r}")
+        if self.search_px < 1 or self.patch_px < 3 or min(self.click_sigma_px, self.match_sigma_px) <= 0:
+            raise InputError("ClickParams", "search_px >= 1, patch_px >= 3 and positive sigmas are required")
+
+
+@dataclass(frozen=True)
+class MatchParams:
+    """S2 matching. Harris corners (`max_corners` per view, response above `quality`
+    x the strongest, `min_distance_px` apart, `block_px` window, Harris k) inside the
+    convex hull of the S1 points grown by `margin` x its size; NCC on `patch_px`
+    patches after CLAHE (`clahe`, clip limit; 0 = off); candidates within `search_px`
+    of the affine prediction from S1, then within `band_px` of the epipolar line of F
+    (MAGSAC, `ransac_px`); matches kept when mutual, NCC >= `min_ncc`, and within
+    `disparity_px` of the median displacement of their `neighbours` nearest matches.
+    span: views i and i + 1 .. i + span are matched."""
+    max_corners: int = 4000
+    quality: float = 0.001
+    min_distance_px: float = 6.0
+    block_px: int = 5
+    harris_k: float = 0.04
+    margin: float = 0.15
+    patch_px: int = 15
+    clahe: float = 2.0
+    search_px: float = 40.0
+    band_px: float = 1.5
+    ransac_px: float = 1.0
+    min_ncc: float = 0.8
+    neighbours: int = 8
+    disparity_px: float = 3.0
+    span: int = 1
+
+    def check(self) -> None:
+        if self.span < 1 or self.max_corners < 1 or self.patch_px < 3 or self.neighbours < 2:
+            raise InputError("MatchParams", "span >= 1, max_corners >= 1, patch_px >= 3 and neighbours >= 2 "
+                                            "are required")
+
+
+@dataclass(frozen=True)
+class ClickReport:
+    """S1: `moved_px` (k,) pixels each click moved; `low_ncc` [(label, view, or link
+    'view_a->view_b' in chain mode)] whose match was rejected (NCC or window border)."""
+    moved_px: np.ndarray
+    low_ncc: list
+
+
+@dataclass(frozen=True)
+class MatchReport:
+    """S2 counts: corners per view, and per neighbouring pair the candidate pairs
+    (near the prediction and in the epipolar band), mutual matches and consistent matches;
+    `tracks_by_length` {views seen: tracks}, `dropped_tracks` (two points in one view)."""
+    corners: list
+    candidates: list
+    mutual: list
+    consistent: list
+    tracks_by_length: dict
+    dropped_tracks: int
+
+
+@dataclass(frozen=True)
+class TrackParams:
+    clicks: ClickParams = ClickParams()
+    matches: MatchParams = MatchParams()
+
+
+@dataclass(frozen=True)
+class TrackReport:
+    """What `build_tracks` did: S1 and S2 reports, timings {stage: seconds}."""
+    clicks: ClickReport
+    matches: MatchReport
+    timings: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Tracks:
+    """Sightings of tracks: view (k,) int64 index into `views` (names), track (k,) int64,
+    xy (k, 2) float64 pixels; `labels` (n_tracks,): the S1 label, or None for S2;
+    `report` of the run that made them, if any."""
+    view: np.ndarray
+    track: np.ndarray
+    xy: np.ndarray
+    labels: list
+    views: list
+    report: TrackReport | None = None
+
+    def observations(self):
+        """The calibration's input (`o3dface.calib.observations.Observations`), S1 tracks first."""
+        from .calib.observations import Observations
+        order = np.argsort([label is None for label in self.labels], kind="stable")
+        new_index = np.empty(len(order), np.int64)
+        new_index[order] = np.arange(len(order))
+        return Observations.from_arrays(self.view, new_index[self.track], self.xy, source="tracks")
+
+
+# ---------------------------------------------------------------- public API
+def build_tracks(images: dict, features: Features, params: TrackParams = TrackParams()) -> Tracks:
+    """S1 refinement + S2 matching in one call: S1 tracks (labels sorted) first, then
+    S2; `Tracks.report` holds the counts per stage and timings."""
+    clock = time.perf_counter()
+    s1, clicks = refine_clicks_report(images, features, params=params.clicks)
+    timings = {"s1": time.perf_counter() - clock}
+    s2, matches = match_points_report(images, s1, params=params.matches)
+    timings["s2"] = time.perf_counter() - clock - timings["s1"]
+    labels = sorted(s1.points)
+    sightings = [(s2.views.index(v), i, xy) for i, label in enumerate(labels)
+                 for v, xy in sorted(s1.points[label].items())]
+    view, track, xy = zip(*sightings)
+    return Tracks(np.concatenate([np.asarray(view, np.int64), s2.view]),
+                  np.concatenate([np.asarray(track, np.int64), s2.track + len(labels)]),
+                  np.vstack([np.array(xy), s2.xy]), labels + s2.labels, s2.views,
+                  TrackReport(clicks, matches, timings))
+
+
+def refine_clicks(images: dict, features: Features, *, params: ClickParams = ClickParams()) -> Features:
+    """The S1 clicks refined by NCC (see `ClickParams`); images {view: (h, w, 3) uint8}."""
+    return refine_clicks_report(images, features, params=params)[0]
+
+
+def refine_clicks_report(images: dict, features: Features, *,
+                         params: ClickParams = ClickParams()) -> tuple[Features, ClickReport]:
+    params.check()
+    names, grey = check_inputs(images, features)
+    scale = max(features.size) / BASE_SIZE_PX
+    patch, search = _odd(params.patch_px * scale), params.search_px
+    points, moved, low = {}, [], []
+    for label, per_view in features.points.items():
+        order = sorted(per_view, key=names.index)
+        clicks = np.array([per_view[v] for v in order])
+        if params.mode == "none":
+            refined = clicks
+        elif params.mode == "reference":
+            refined, bad = _to_reference(grey, order, clicks, patch, search, params.min_ncc)
+            low += [(label, order[i]) for i in bad]
+        else:
+            refined, bad = _chain(grey, order, clicks, patch, search, params)
+            low += [(label, f"{order[i]}->{order[i + 1]}") for i in bad]
+        points[label] = dict(zip(order, refined))
+        moved.append(np.linalg.norm(refined - clicks, axis=1))
+    return Features(features.size, points), ClickReport(np.concatenate(moved), low)
+
+
+def match_points(images: dict, s1: Features, *, params: MatchParams = MatchParams()) -> Tracks:
+    """S2 tracks (labels None) from Harris corners matched between neighbouring views."""
+    return match_points_report(images, s1, params=params)[0]
+
+
+def match_points_report(images: dict, s1: Features, *,
+                        params: MatchParams = MatchParams()) -> tuple[Tracks, MatchReport]:
+    params.check()
+    names, grey = check_inputs(images, s1)
+    scale = max(s1.size) / BASE_SIZE_PX
+    grey = [grey[n] for n in names]
+    if params.clahe > 0:
+        clahe = cv2.createCLAHE(clipLimit=params.clahe, tileGridSize=(8, 8))
+        grey = [clahe.apply(np.uint8(g)).astype(np.float32) for g in grey]
+    corners = [_corners(g, _face_mask(g.shape, s1, name, params.margin), params, scale)
+               for g, name in zip(grey, names)]
+    patch = _odd(params.patch_px * scale)
+    descriptors = [_patches(g, c, patch) for g, c in zip(grey, corners)]
+    pairs = [(i, j) for i in range(len(names)) for j in range(i + 1, min(i + params.span + 1, len(names)))]
+    matched = [_match_pair(corners, descriptors, s1, names, i, j, params, scale) for i, j in pairs]
+    edges = [(i, j, m) for (i, j), (m, _) in zip(pairs, matched)]
+    tracks, by_length, dropped = _chain_tracks(corners, edges, names)
+    counts = {key: [stats[key] for _, stats in matched] for key in ("candidates", "mutual", "consistent")}
+    return tracks, MatchReport([len(c) for c in corners], **counts, tracks_by_length=by_length,
+                               dropped_tracks=dropped)
+
+
+def check_inputs(images: dict, features: Features) -> tuple[list, list]:
+    """Validate images and clicks; return the view names in order and {name: (h, w) float32 grey}.
+    Raises InputError naming the view or label that is wrong."""
+    if not isinstance(images, dict) or len(images) < 2:
+        raise InputError("images", "need a dict of at least two views {name: (h, w, 3) uint8}")
+    names = sorted(images)
+    for name in names:
+        shape = np.shape(images[name])
+        if len(shape) != 3 or shape[2] != 3:
+            raise InputError(f"images[{name}]", f"expected an (h, w, 3) image, got shape {shape}")
+        if shape[:2] != np.shape(images[names[0]])[:2]:
+            raise InputError(f"images[{name}]", f"is {shape[1]}x{shape[0]}, but {names[0]} is "
+                                                f"{np.shape(images[names[0]])[1]}x{np.shape(images[names[0]])[0]}")
+    h, w = np.shape(images[names[0]])[:2]
+    if tuple(features.size) != (w, h):
+        raise InputError("features", f"image size {list(features.size)} does not match the images ({w}x{h})")
+    for label, per_view in features.points.items():
+        if len(per_view) < 2:
+            raise InputError(f"features.{label}", f"clicked in {len(per_view)} view(s) "
+                                                  f"({', '.join(per_view) or 'none'}); need at least two")
+        for view, xy in per_view.items():
+            if view not in images:
+                raise InputError(f"features.{label}.{view}", "no such image")
+            x, y = np.asarray(xy, float)
+            if not (-0.5 <= x <= w - 0.5 and -0.5 <= y <= h - 0.5):
+                raise InputError(f"features.{label}.{view}", f"({x:g}, {y:g}) lies outside the {w}x{h} image")
+    grey = {n: cv2.cvtColor(np.asarray(images[n], np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32) for n in names}
+    return names, grey
+
+
+# ---------------------------------------------------------------- S1 helpers
+def _to_reference(grey, order, clicks, patch, search, min_ncc):
+    """Each click moved to the best match of the middle view's patch (the paper's S1
+    refinement); returns (n, 2) positions and the indices whose match was rejected."""
+    ref = len(order) // 2
+    found = [match_patch(grey[order[ref]], clicks[ref], grey[v], clicks[i], patch, search) for i, v in enumerate(order)]
+    good = np.array([interior and score >= min_ncc for _, score, interior in found])
+    good[ref] = False
+    refined = np.where(good[:, None], np.array([xy for xy, _, _ in found]), clicks)
+    return refined, [i for i in range(len(order)) if not good[i] and i != ref]
+
+
+def _chain(grey, order, clicks, patch, search, params: ClickParams):
+    """Clicks fused with the NCC displacements between neighbouring views: least squares
+    over p (n, 2) of sum |p_i - c_i|² / σc² + sum |p_i+1 - p_i - d_i|² / σm², where
+    d_i is where the patch at click i lands in view i + 1, minus click i. A displacement
+    whose residual exceeds max_residual_px after a first solve is dropped, the fit repeated."""
+    n = len(order)
+    links, shifts, bad = [], [], []
+    for i in range(n - 1):
+        xy, score, interior = match_patch(grey[order[i]], clicks[i], grey[order[i + 1]], clicks[i + 1],
+                                          patch, search)
+        if not interior or score < params.min_ncc:
+            bad.append(i)
+        else:
+            links.append(i)
+            shifts.append(xy - clicks[i])
+    links, shifts = np.asarray(links, int), np.reshape(shifts, (-1, 2))
+    keep = np.ones(len(links), bool)
+    for _ in range(2):
+        A = np.zeros((int(keep.sum()), n))
+        A[np.arange(len(A)), links[keep]], A[np.arange(len(A)), links[keep] + 1] = -1.0, 1.0
+        system = np.vstack([np.eye(n) / params.click_sigma_px, A / params.match_sigma_px])
+        rhs = np.vstack([clicks / params.click_sigma_px, shifts[keep] / params.match_sigma_px])
+        solution = np.linalg.lstsq(system, rhs, rcond=None)[0]
+        residual = np.linalg.norm(solution[links + 1] - solution[links] - shifts, axis=1)
+        keep = residual <= params.max_residual_px
+    return solution, bad + [int(i) for i in links[~keep]]
+
+
+def match_patch(ref_grey: np.ndarray, ref_xy, grey: np.ndarray, guess_xy, patch: int, search: int):
+    """Where the (patch, patch) patch of `ref_grey` centred at `ref_xy` best matches
+    `grey` within +-search pixels of `guess_xy`: ((2,) pixels, best NCC, whether the
+    peak is inside the window: one on its border is no local maximum, so no match).
+    The NCC surface comes from cv2.matchTemplate; the peak is refined by a parabola per axis."""
+    template = cv2.getRectSubPix(ref_grey, (patch, patch), (float(ref_xy[0]), float(ref_xy[1])))
+    centre = np.rint(np.asarray(guess_xy, float))
+    side = patch + 2 * search
+    region = cv2.getRectSubPix(grey, (side, side), (float(centre[0]), float(centre[1])))
+    ncc = cv2.matchTemplate(region, template, cv2.TM_CCOEFF_NORMED)
+    iy, ix = np.unravel_index(int(np.argmax(ncc)), ncc.shape)
+    interior = 0 < ix < 2 * search and 0 < iy < 2 * search
+    offset = np.array([ix, iy], float) - search
+    if interior:
+        offset += [_parabola_peak(*ncc[iy, ix - 1:ix + 2]), _parabola_peak(*ncc[iy - 1:iy + 2, ix])]
+    return centre + offset, float(ncc[iy, ix]), interior
+
+
+def _parabola_peak(left: float, mid: float, right: float) -> float:
+    """Sub-pixel offset of the vertex of the parabola through three samples."""
+    curvature = left - 2.0 * mid + right
+    return float(np.clip(0.5 * (left - right) / curvature, -0.5, 0.5)) if curvature < 0 else 0.0
+
+
+def _odd(size: float) -> int:
+    return max(3, int(round(size)) // 2 * 2 + 1)
+
+
+# ---------------------------------------------------------------- S2 helpers
+def _face_mask(shape: tuple, s1: Features, view: str, margin: float) -> np.ndarray:
+    """(h, w) uint8 mask: the convex hull of the view's S1 points grown by `margin` x its size."""
+    xy = np.array([per_view[view] for per_view in s1.points.values() if view in per_view])
+    mask = np.zeros(shape, np.uint8)
+    if len(xy) < 3:
+        return mask
+    centre = xy.mean(axis=0)
+    grown = centre + (xy - centre) * (1.0 + 2.0 * margin)
+    hull = cv2.convexHull(np.round(grown).astype(np.int32))
+    return cv2.fillConvexPoly(mask, hull, 255)
+
+
+def _corners(grey: np.ndarray, mask: np.ndarray, params: MatchParams, scale: float) -> np.ndarray:
+    """(n, 2) float64 Harris corners inside `mask`, refined to sub-pixel by cv2.cornerSubPix."""
+    found = cv2.goodFeaturesToTrack(grey, params.max_corners, params.quality, params.min_distance_px * scale,
+                                    mask=mask, blockSize=params.block_px, useHarrisDetector=True, k=params.harris_k)
+    if found is None:
+        return np.zeros((0, 2))
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 20, 0.01)
+    refined = cv2.cornerSubPix(grey, found.astype(np.float32), (3, 3), (-1, -1), criteria)
+    return refined.reshape(-1, 2).astype(np.float64)
+
+
+def _patches(grey: np.ndarray, xy: np.ndarray, patch: int) -> np.ndarray:
+    """(n, patch²) float32 zero-mean unit-norm patches around the rounded points (n, 2):
+    the dot product of two rows is their NCC."""
+    half = patch // 2
+    padded = np.pad(grey, half, mode="reflect")
+    col, row = (np.rint(xy).astype(int) + half).T
+    offsets = np.arange(-half, half + 1)
+    rows = padded[row[:, None, None] + offsets[None, :, None], col[:, None, None] + offsets[None, None, :]]
+    flat = rows.reshape(len(xy), -1)
+    flat = flat - flat.mean(axis=1, keepdims=True)
+    return flat / np.maximum(np.linalg.norm(flat, axis=1, keepdims=True), 1e-6)
+
+
+def _match_pair(corners, descriptors, s1: Features, names, i: int, j: int, params: MatchParams, scale: float):
+    """Matches (m, 2) corner indices between views i and j, and counts per stage. First
+    mutual NCC matches near the affine prediction from S1; then F (MAGSAC) from them and
+    S1, and a second matching restricted to the epipolar band; then disparity consistency."""
+    a, b = corners[i], corners[j]
+    shared = [label for label, pv in s1.points.items() if names[i] in pv and names[j] in pv]
+    s1_a = np.array([s1.points[label][names[i]] for label in shared]).reshape(-1, 2)
+    s1_b = np.array([s1.points[label][names[j]] for label in shared]).reshape(-1, 2)
+    stats = {"candidates": 0, "mutual": 0, "consistent": 0}
+    if len(a) == 0 or len(b) == 0 or len(shared) < 3:
+        return np.zeros((0, 2), int), stats
+    affine = cv2.estimateAffine2D(s1_a, s1_b, method=cv2.LMEDS)[0]
+    predicted = a @ affine[:, :2].T + affine[:, 2]
+    ia, ib = _candidates(predicted, b, params.search_px * scale)
+    first = _mutual_best(ia, ib, descriptors[i], descriptors[j], params.min_ncc)
+    F, _ = cv2.findFundamentalMat(np.vstack([s1_a, a[first[:, 0]]]), np.vstack([s1_b, b[first[:, 1]]]),
+                                  cv2.USAC_MAGSAC, params.ransac_px * scale, 0.999, 10000)
+    if F is not None and F.shape == (3, 3):
+        lines = np.hstack([a[ia], np.ones((len(ia), 1))]) @ F.T
+        band = np.abs(np.einsum("ij,ij->i", lines[:, :2], b[ib]) + lines[:, 2]) / np.linalg.norm(lines[:, :2], axis=1)
+        ia, ib = ia[band <= params.band_px * scale], ib[band <= params.band_px * scale]
+    matches = _mutual_best(ia, ib, descriptors[i], descriptors[j], params.min_ncc)
+    stats["candidates"], stats["mutual"] = len(ia), len(matches)
+    matches = matches[_consistent(a[matches[:, 0]], b[matches[:, 1]], params, scale)]
+    stats["consistent"] = len(matches)
+    return matches, stats
+
+
+def _candidates(predicted: np.ndarray, b: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """All pairs (index in predicted, index in b) with b within `radius` of the prediction."""
+    pairs = cKDTree(predicted).sparse_distance_matrix(cKDTree(b), radius, output_type="ndarray")
+    return pairs["i"].astype(int), pairs["j"].astype(int)
+
+
+def _mutual_best(ia, ib, desc_a, desc_b, min_ncc: float) -> np.ndarray:
+    """(m, 2) candidate pairs that are each other's best NCC, with NCC >= min_ncc."""
+    ncc = np.einsum("ij,ij->i", desc_a[ia], desc_b[ib])
+    keep = _is_best(ia, ncc) & _is_best(ib, ncc) & (ncc >= min_ncc)
+    return np.stack([ia[keep], ib[keep]], axis=1)
+
+
+def _is_best(keys: np.ndarray, score: np.ndarray) -> np.ndarray:
+    """(m,) bool: the row has the highest score among the rows of its key."""
+    order = np.lexsort((-score, keys))
+    best = np.zeros(len(keys), bool)
+    best[order[np.r_[True, keys[order][1:] != keys[order][:-1]]]] = True
+    return best
+
+
+def _consistent(xa: np.ndarray, xb: np.ndarray, params: MatchParams, scale: float) -> np.ndarray:
+    """(m,) bool: the displacement xb - xa is within disparity_px of the median
+    displacement of the match's `neighbours` nearest matches (in the first view)."""
+    k = min(params.neighbours, len(xa) - 1)
+    if k < 2:
+        return np.zeros(len(xa), bool)
+    shift = xb - xa
+    neighbours = cKDTree(xa).query(xa, k + 1)[1][:, 1:]
+    median = np.median(shift[neighbours], axis=1)
+    return np.linalg.norm(shift - median, axis=1) <= params.disparity_px * scale
+
+
+def _chain_tracks(corners, edges, names) -> tuple[Tracks, dict, int]:
+    """Union-find over the pairwise matches (connected components of the match graph);
+    a component with two corners in one view is dropped."""
+    offsets = np.cumsum([0] + [len(c) for c in corners])
+    src = np.concatenate([offsets[i] + m[:, 0] for i, _, m in edges] + [np.zeros(0, int)])
+    dst = np.concatenate([offsets[j] + m[:, 1] for _, j, m in edges] + [np.zeros(0, int)])
+    graph = coo_matrix((np.ones(len(src)), (src, dst)), shape=(offsets[-1], offsets[-1]))
+    _, component = connected_components(graph, directed=False)
+    node_view = np.repeat(np.arange(len(corners)), np.diff(offsets))
+    size = np.bincount(component)
+    per_view = np.unique(np.stack([component, node_view], axis=1), axis=0)
+    distinct = np.bincount(per_view[:, 0], minlength=len(size))
+    good = (size >= 2) & (distinct == size)
+    keep = good[component]
+    new_id = np.cumsum(good) - 1
+    xy = np.concatenate(corners + [np.zeros((0, 2))])
+    tracks = Tracks(node_view[keep].astype(np.int64), new_id[component[keep]].astype(np.int64),
+                    xy[keep], [None] * int(good.sum()), list(names))
+    lengths, counts = np.unique(size[good], return_counts=True)
+    return tracks, dict(zip(lengths.tolist(), counts.tolist())), int(((size >= 2) & ~good).sum())

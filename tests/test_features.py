@@ -1,0 +1,150 @@
+"""S1 click refinement and S2 tracks, checked against the ground truth of synthetic
+datasets: clicks against the projected landmarks, tracks triangulated with the true
+cameras against their sightings and the scan surface."""
+import cv2
+import numpy as np
+import open3d as o3d
+import pytest
+
+from o3dface.errors import InputError
+from o3dface.features import (ClickParams, Tracks, build_tracks, match_patch, match_points,
+                              refine_clicks)
+from o3dface.io import Features, read_cameras, read_features, read_image, read_landmarks, read_mesh
+from o3dface.synth import SynthParams, load_subject, make_dataset
+
+
+def _load(folder):
+    images = {p.name: read_image(p) for p in sorted((folder / "images").glob("*.png"))}
+    return (images, read_features(folder / "features.json"), read_cameras(folder / "cameras.json"),
+            read_landmarks(folder / "landmarks.json"), folder)
+
+
+@pytest.fixture(scope="module")
+def sample(tmp_path_factory):
+    out = tmp_path_factory.mktemp("features") / "sample"
+    make_dataset(load_subject("sample"), out, SynthParams(views=9, yaw_deg=40, noise_px=2.0, size=(512, 512), seed=1))
+    return _load(out)
+
+
+@pytest.fixture(scope="module")
+def sample_tracks(sample):
+    images, features, *_ = sample
+    return build_tracks(images, features)
+
+
+def _click_errors(features: Features, cameras, landmarks) -> np.ndarray:
+    return np.array([np.linalg.norm(cameras.project(view, landmarks.points[label][None])[0] - xy)
+                     for label, per_view in features.points.items() for view, xy in per_view.items()])
+
+
+def _triangulate(tracks: Tracks, cameras) -> tuple[np.ndarray, np.ndarray]:
+    """DLT of every track with the true cameras: points (n, 3), reprojection error per sighting (k,)."""
+    P = np.array([cameras.projection(v) for v in tracks.views])[tracks.view]
+    rows = np.concatenate([tracks.xy[:, :1] * P[:, 2] - P[:, 0], tracks.xy[:, 1:] * P[:, 2] - P[:, 1]])
+    owner = np.concatenate([tracks.track, tracks.track])
+    X = np.array([np.linalg.svd(rows[owner == t])[2][-1] for t in range(len(tracks.labels))])
+    X = X[:, :3] / X[:, 3:]
+    projected = np.einsum("kij,kj->ki", P, np.hstack([X[tracks.track], np.ones((len(tracks.track), 1))]))
+    return X, np.linalg.norm(projected[:, :2] / projected[:, 2:] - tracks.xy, axis=1)
+
+
+def test_match_patch_recovers_a_known_subpixel_shift():
+    rng = np.random.default_rng(0)
+    image = cv2.GaussianBlur(rng.uniform(0, 255, (120, 120)).astype(np.float32), (0, 0), 2.0)
+    shift = np.array([1.3, -0.6])
+    moved = cv2.warpAffine(image, np.float32([[1, 0, shift[0]], [0, 1, shift[1]]]), (120, 120),
+                           flags=cv2.INTER_CUBIC)
+    xy, ncc, interior = match_patch(image, (60.0, 60.0), moved, (60.0, 60.0), 17, 3)
+    assert ncc > 0.95 and interior
+    assert np.linalg.norm(xy - (60.0 + shift)) < 0.1
+
+
+def test_refinement_reduces_the_click_error_at_2px_noise(sample):
+    images, features, cameras, landmarks, _ = sample
+    before = _click_errors(features, cameras, landmarks)
+    after = _click_errors(refine_clicks(images, features), cameras, landmarks)
+    assert before.mean() > 1.5
+    assert after.mean() < 0.8 * before.mean()
+    assert np.median(after) < np.median(before)
+
+
+def test_refinement_mode_none_keeps_the_clicks(sample):
+    images, features, *_ = sample
+    kept = refine_clicks(images, features, params=ClickParams(mode="none"))
+    assert all(np.array_equal(kept.points[l][v], xy) for l, pv in features.points.items() for v, xy in pv.items())
+
+
+def test_s2_tracks_are_many_and_reproject_within_a_pixel(sample, sample_tracks):
+    _, _, cameras, _, _ = sample
+    s2 = np.array([label is None for label in sample_tracks.labels])
+    assert s2.sum() >= 200
+    _, errors = _triangulate(sample_tracks, cameras)
+    on_s2 = s2[sample_tracks.track]
+    assert np.median(errors[on_s2]) < 1.0
+    worst = np.zeros(len(s2))
+    np.maximum.at(worst, sample_tracks.track, errors)
+    assert np.mean(worst[s2] > 3.0) < 0.03
+
+
+def test_s2_points_lie_on_the_scan(sample, sample_tracks):
+    _, _, cameras, landmarks, folder = sample
+    X, _ = _triangulate(sample_tracks, cameras)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(read_mesh(folder / "scan.ply")))
+    s2 = np.array([label is None for label in sample_tracks.labels])
+    distance = scene.compute_distance(o3d.core.Tensor(X[s2].astype(np.float32))).numpy()
+    assert np.median(distance) < 0.01 * landmarks.head_height
+
+
+def test_tracks_hold_one_sighting_per_view_and_report_their_stages(sample_tracks):
+    pairs = np.stack([sample_tracks.view, sample_tracks.track], axis=1)
+    assert len(np.unique(pairs, axis=0)) == len(pairs)
+    report = sample_tracks.report.matches
+    assert len(report.corners) == 9 and len(report.mutual) == 8
+    assert all(c <= m <= n for c, m, n in zip(report.consistent, report.mutual, report.candidates))
+    s2 = np.array([label is None for label in sample_tracks.labels])
+    lengths, counts = np.unique(np.bincount(sample_tracks.track)[s2], return_counts=True)
+    assert dict(zip(lengths.tolist(), counts.tolist())) == report.tracks_by_length
+
+
+def test_observations_number_the_s1_tracks_first():
+    tracks = Tracks(np.array([0, 1, 0, 1, 0, 2]), np.array([0, 0, 1, 1, 2, 2]),
+                    np.arange(12.0).reshape(6, 2), [None, "nose_tip", None], ["a", "b", "c"])
+    obs = tracks.observations()
+    assert obs.track.tolist() == [1, 1, 0, 0, 2, 2]
+    assert np.array_equal(obs.xy, tracks.xy) and obs.view.tolist() == [0, 1, 0, 1, 0, 2]
+
+
+def _two_views(size=(64, 64)):
+    image = np.full((size[1], size[0], 3), 128, np.uint8)
+    return {"view_00.png": image, "view_01.png": image.copy()}
+
+
+def _clicks(points, size=(64, 64)):
+    return Features(size, {label: {v: np.array(xy, float) for v, xy in pv.items()} for label, pv in points.items()})
+
+
+def test_a_label_clicked_in_one_view_is_an_input_error():
+    features = _clicks({"nose_tip": {"view_00.png": (10, 10)}})
+    with pytest.raises(InputError, match=r"features\.nose_tip.*one view|features\.nose_tip.*1 view"):
+        refine_clicks(_two_views(), features)
+
+
+def test_a_click_outside_the_image_is_an_input_error():
+    features = _clicks({"chin": {"view_00.png": (10, 10), "view_01.png": (70, 10)}})
+    with pytest.raises(InputError, match=r"features\.chin\.view_01\.png.*outside the 64x64"):
+        match_points(_two_views(), features)
+
+
+def test_views_of_different_sizes_are_an_input_error():
+    images = _two_views()
+    images["view_01.png"] = np.zeros((32, 64, 3), np.uint8)
+    features = _clicks({"chin": {"view_00.png": (10, 10), "view_01.png": (10, 10)}})
+    with pytest.raises(InputError, match=r"images\[view_01\.png\].*64x32.*view_00\.png is 64x64"):
+        build_tracks(images, features)
+
+
+def test_a_click_in_a_missing_view_is_an_input_error():
+    features = _clicks({"chin": {"view_00.png": (10, 10), "view_07.png": (10, 10)}})
+    with pytest.raises(InputError, match=r"features\.chin\.view_07\.png.*no such image"):
+        refine_clicks(_two_views(), features)
