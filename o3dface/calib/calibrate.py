@@ -1,0 +1,151 @@
+"""The calibration pipeline (Section 2 of the paper): sightings of point tracks in
+uncalibrated views -> projective reconstruction -> self-calibration (Q*∞, s = 0,
+γ = 1) -> metric upgrade -> Euclidean bundle adjustment with one shared K.
+
+Input: `Observations` (view index, track index, xy pixels). Output: `Calibration`
+in the reconstruction's metric frame: the reference view's camera at R = I, t = 0,
+unit distance from it to the points' centroid (an arbitrary similarity: downstream
+stages fix the scale).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import DegenerateInputError, InputError
+from .bundle import BundleParams, bundle_adjust
+from .observations import ImageFrame, Observations
+from .projective import ProjectiveParams, reconstruct_projective
+from .selfcalib import SelfCalibParams, self_calibrate
+
+
+@dataclass(frozen=True)
+class CalibrationParams:
+    """min_views: fewest views accepted; min_rotation_deg: the largest rotation
+    between two views must exceed it (below, self-calibration is ill-posed);
+    max_focal_std: largest accepted relative standard deviation of the focal length
+    (Gauss-Newton estimate of the bundle adjustment); max_rmse_px: largest accepted
+    reprojection RMSE of the inliers."""
+    projective: ProjectiveParams = ProjectiveParams()
+    selfcalib: SelfCalibParams = SelfCalibParams()
+    bundle: BundleParams = BundleParams()
+    min_views: int = 3
+    min_rotation_deg: float = 5.0
+    max_focal_std: float = 0.05
+    max_rmse_px: float = 3.0
+
+
+@dataclass(frozen=True)
+class CalibrationReport:
+    """What each stage did: counts, residuals (pixels unless said), timings (seconds).
+    linear_singular_values: (10,) of the linear Q*∞ system, relative to the largest;
+    intrinsic_std_px: (3,) std of f, x0, y0 (NaN where held)."""
+    n_views: int
+    n_tracks: int
+    n_points: int
+    n_observations: int
+    n_inliers: int
+    reference_pair: tuple[int, int]
+    projective_rmse_px: float
+    selfcalib_residual: float
+    linear_singular_values: np.ndarray
+    focal_selfcalib_px: float
+    intrinsic_std_px: np.ndarray
+    max_rotation_deg: float
+    timings: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """K (3,3) pixels, shared; R (n,3,3), t (n,3): x_cam = R X + t (OpenCV axes);
+    points (m,3) per track (NaN: not reconstructed); point_errors (m,) RMS reprojection
+    error of each point (pixels, NaN if none); inliers (k,) bool per input sighting;
+    rmse: reprojection RMSE over the inliers (pixels)."""
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    points: np.ndarray
+    point_errors: np.ndarray
+    inliers: np.ndarray
+    rmse: float
+    report: CalibrationReport
+
+
+def calibrate(observations: Observations, image_size: tuple[int, int], *,
+              params: CalibrationParams = CalibrationParams()) -> Calibration:
+    """Self-calibrate cameras with one shared K and reconstruct the tracks' 3D points.
+
+    observations: pixel sightings (see `Observations.from_arrays`); image_size (w, h)
+    pixels. Raises `DegenerateInputError` for too few views or points, collinear or
+    coplanar points, or too little rotation; `InputError` for malformed input."""
+    timings, clock = {}, time.perf_counter()
+    frame = ImageFrame.of(image_size)
+    _check_counts(observations, params)
+    obs = observations.with_xy(frame.normalise(observations.xy))
+    projective = reconstruct_projective(obs, frame.scale, params.projective)
+    timings["projective"], clock = time.perf_counter() - clock, time.perf_counter()
+    reference = projective.reference_pair[0]
+    metric = self_calibrate(projective.P, projective.X, obs.select(projective.inliers),
+                            reference, params.selfcalib)
+    timings["selfcalib"], clock = time.perf_counter() - clock, time.perf_counter()
+    max_rotation = max_relative_rotation_deg(metric.R)
+    if max_rotation < params.min_rotation_deg:
+        raise DegenerateInputError("observations", f"the views span only {max_rotation:.1f}° of "
+                                   f"rotation (< {params.min_rotation_deg}°): too little to "
+                                   "self-calibrate")
+    inliers = projective.inliers
+    result = bundle_adjust(metric.K, metric.R, metric.t, metric.points, obs.select(inliers),
+                           reference, frame.scale, params.bundle)
+    timings["bundle"] = time.perf_counter() - clock
+    _check_result(result, frame, params)
+    report = CalibrationReport(
+        observations.n_views, observations.n_tracks, int(np.isfinite(result.points[:, 0]).sum()),
+        len(obs.view), int(inliers.sum()), projective.reference_pair, projective.rmse * frame.scale,
+        metric.residual, metric.singular_values / metric.singular_values[0],
+        metric.K[0, 0] * frame.scale, result.intrinsic_std_px, max_rotation, timings)
+    return Calibration(frame.matrix @ result.K, result.R, result.t, result.points,
+                       _point_errors(obs.select(inliers), result), inliers, result.rmse, report)
+
+
+def max_relative_rotation_deg(R: np.ndarray) -> float:
+    """Largest rotation angle (degrees) between two of the (n,3,3) rotations R."""
+    cos = (np.einsum("aij,bij->ab", R, R) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(cos, -1, 1))).max())
+
+
+def _check_counts(obs: Observations, params: CalibrationParams) -> None:
+    if not isinstance(obs, Observations):
+        raise InputError("observations", "expected an Observations (Observations.from_arrays)")
+    n_views = len(np.unique(obs.view))
+    if n_views < params.min_views:
+        raise DegenerateInputError("observations", f"{n_views} view(s) seen; self-calibration "
+                                   f"needs at least {params.min_views}")
+    if np.sum(obs.counts() >= 2) < params.projective.min_common:
+        raise DegenerateInputError("observations", f"fewer than {params.projective.min_common} "
+                                   "points are seen in two views or more")
+
+
+def _check_result(result, frame: ImageFrame, params: CalibrationParams) -> None:
+    """Refuse a bundle adjustment that diverged or left the focal length undetermined."""
+    focal = result.K[0, 0] * frame.scale
+    if not (focal > 0 and result.rmse <= params.max_rmse_px):
+        raise DegenerateInputError("observations", f"the bundle adjustment did not converge "
+                                   f"(focal {focal:.0f} px, RMSE {result.rmse:.1f} px): too "
+                                   "little rotation or too much noise")
+    focal_std = result.intrinsic_std_px[0] / focal
+    if not focal_std <= params.max_focal_std:
+        raise DegenerateInputError("observations", f"the focal length is undetermined (±"
+                                   f"{100 * focal_std:.0f}% at 1σ > {100 * params.max_focal_std:.0f}%):"
+                                   " too little rotation or too few points")
+
+
+def _point_errors(obs: Observations, result) -> np.ndarray:
+    """(m,) RMS reprojection error per track (pixels), NaN where none."""
+    known = np.isfinite(result.points[obs.track, 0])
+    m = len(result.points)
+    sums = np.bincount(obs.track[known], weights=result.errors**2, minlength=m)
+    counts = np.bincount(obs.track[known], minlength=m)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.sqrt(sums / counts)

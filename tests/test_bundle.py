@@ -1,0 +1,84 @@
+"""Euclidean bundle adjustment (o3dface/calib/bundle.py) and the calibration front
+door `calibrate` (projective -> self-calibration -> bundle) on known cameras."""
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from o3dface.calib import BundleParams, CalibrationParams, Observations, calibrate
+from o3dface.calib.bundle import bundle_adjust
+from o3dface.calib.observations import ImageFrame
+from o3dface.calib.selfcalib import to_reference_frame
+from o3dface.calib.simulate import SceneParams, make_scene, rotation_error_deg
+
+
+def test_bundle_recovers_the_truth_from_a_perturbed_start():
+    scene = make_scene(SceneParams(), seed=7)
+    frame = ImageFrame.of(scene.image_size)
+    obs = scene.observations.with_xy(frame.normalise(scene.observations.xy))
+    R, t, points = to_reference_frame(scene.R, scene.t, scene.points, 4)
+    rng = np.random.default_rng(0)
+    K0 = np.linalg.inv(frame.matrix) @ scene.K
+    K0[0, 0] = K0[1, 1] = K0[0, 0] * 1.05
+    R0 = Rotation.from_rotvec(rng.normal(scale=np.radians(1.0), size=(len(R), 3))).as_matrix() @ R
+    R0[4] = R[4]
+    t0 = t + rng.normal(scale=0.01, size=t.shape) * (np.arange(len(t)) != 4)[:, None]
+    result = bundle_adjust(K0, R0, t0, points + rng.normal(scale=0.01, size=points.shape),
+                           obs, 4, frame.scale)
+    assert result.K[0, 0] * frame.scale == pytest.approx(scene.K[0, 0], rel=1e-3)
+    assert rotation_error_deg(result.R, scene.R) < 0.05
+    assert result.rmse < 1e-4
+    assert np.isnan(result.intrinsic_std_px[1:]).all()
+
+
+def test_noise_free_calibration_recovers_focal_and_rotations():
+    scene = make_scene(SceneParams(), seed=8)
+    calib = calibrate(scene.observations, scene.image_size)
+    assert calib.K[0, 0] == pytest.approx(scene.K[0, 0], rel=1e-3)
+    np.testing.assert_allclose(calib.K[:2, 2], scene.K[:2, 2])
+    assert rotation_error_deg(calib.R, scene.R) < 0.05
+    assert calib.rmse < 1e-3 and calib.report.n_points == len(scene.points)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_half_pixel_noise_gives_focal_within_two_percent(seed):
+    scene = make_scene(SceneParams(noise_px=0.5), seed=seed)
+    calib = calibrate(scene.observations, scene.image_size)
+    assert calib.K[0, 0] == pytest.approx(scene.K[0, 0], rel=0.02)
+    assert rotation_error_deg(calib.R, scene.R) < 0.5
+    assert 0.5 < calib.rmse < 0.5 * np.sqrt(2)
+    assert calib.report.intrinsic_std_px[0] < 0.02 * scene.K[0, 0]
+    assert calib.report.max_rotation_deg == pytest.approx(80.0, abs=1.0)
+
+
+def test_gross_outliers_are_dropped_and_the_focal_stays_right():
+    scene = make_scene(SceneParams(noise_px=0.5), seed=2)
+    rng = np.random.default_rng(3)
+    obs = scene.observations
+    bad = rng.choice(len(obs.view), len(obs.view) // 30, replace=False)
+    xy = obs.xy.copy()
+    xy[bad] += rng.uniform(15, 40, (len(bad), 2)) * rng.choice([-1, 1], (len(bad), 2))
+    calib = calibrate(obs.with_xy(xy), scene.image_size)
+    assert not calib.inliers[bad].any()
+    assert calib.inliers.sum() >= len(obs.view) - len(bad) - 10
+    assert calib.K[0, 0] == pytest.approx(scene.K[0, 0], rel=0.02)
+    assert calib.rmse < 0.75
+
+
+def test_free_principal_point_is_reported_undetermined_vertically_under_yaw():
+    scene = make_scene(SceneParams(n_points=150, noise_px=0.5), seed=1)
+    params = CalibrationParams(bundle=BundleParams(free_principal_point=True))
+    calib = calibrate(scene.observations, scene.image_size, params=params)
+    f_std, x0_std, y0_std = calib.report.intrinsic_std_px
+    assert y0_std > 10 * x0_std
+    assert abs(calib.K[0, 2] - scene.K[0, 2]) < 4 * x0_std
+
+
+def test_points_seen_once_are_left_unreconstructed():
+    scene = make_scene(SceneParams(), seed=9)
+    obs = scene.observations
+    lone = Observations.from_arrays(np.append(obs.view, 0), np.append(obs.track, obs.n_tracks),
+                                    np.vstack([obs.xy, [[500.0, 500.0]]]))
+    calib = calibrate(lone, scene.image_size)
+    assert np.isnan(calib.points[-1]).all() and np.isnan(calib.point_errors[-1])
+    assert np.isfinite(calib.points[:-1]).all()
+    assert calib.point_errors[:-1].max() < 1e-3
