@@ -1,0 +1,84 @@
+"""End to end, from images and clicks only: a small configuration (coarse generic, small texture,
+snapshots) reconstructs the sample subject; every output exists, loads and agrees."""
+import json
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from o3dface.evaluate import EvaluationParams, evaluate
+from o3dface.io import read_cameras, read_image, read_landmarks, read_mesh
+from o3dface.pipeline import ReconstructParams, reconstruct, write_outputs
+from o3dface.synth import SynthParams, load_subject, make_dataset
+from o3dface.texture import TextureParams
+from o3dface.transforms import fit_similarity
+
+PARAMS = ReconstructParams(generic="coarse", texture=TextureParams(size=256))
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("e2e")
+    make_dataset(load_subject("sample"), root / "ds", SynthParams(views=9, yaw_deg=40.0, noise_px=0.5, size=(1024, 1024)))
+    messages = []
+    result = reconstruct(root / "ds" / "images", root / "ds" / "features.json", params=PARAMS,
+                         cache_dir=root / "out" / ".stages", progress=messages.append)
+    written = write_outputs(result, root / "out", protect=(root / "ds",), snapshot_size=160)
+    return root, result, written, messages
+
+
+def test_every_output_exists_and_loads(run):
+    root, result, written, _ = run
+    out = root / "out"
+    for name in ("head.obj", "head.mtl", "head_texture.png", "head.ply", "head.glb", "cameras.json",
+                 "points_s1.ply", "points_s2.ply", "landmarks.json", "report.json"):
+        assert (out / name).is_file(), name
+    obj = read_mesh(out / "head.obj")
+    assert obj.has_textures() and obj.has_triangle_uvs() and len(obj.triangles) == len(result.mesh.triangles)
+    assert read_mesh(out / "head.ply").has_vertex_colors()
+    assert len(o3d.io.read_triangle_mesh(str(out / "head.glb")).triangles) == len(result.mesh.triangles)
+    assert len(o3d.io.read_point_cloud(str(out / "points_s2.ply")).points) == len(result.s2) > 100
+    assert set(read_landmarks(out / "landmarks.json").points) == set(result.landmarks)
+    report = json.loads((out / "report.json").read_text())
+    assert set(report["stages"]) == {"features", "calibration", "deformation", "texture"}
+    assert report["calibration_rmse_px"] < 1.0
+    assert read_image(written["snapshot_textured"]).shape == (160, 480, 3)
+
+
+def test_progress_is_shown_per_stage(run):
+    messages = run[3]
+    for i, stage in enumerate(("features", "calibration", "deformation", "texture"), 1):
+        assert any(m.startswith(f"[{i}/4] {stage}:") for m in messages)
+
+
+def test_calibration_matches_ground_truth(run):
+    root, result, *_ = run
+    truth = read_cameras(root / "ds" / "cameras.json")
+    focal_error = abs(result.cameras.K[0, 0] / truth.K[0, 0] - 1)
+    assert focal_error < 0.03
+    assert read_cameras(root / "out" / "cameras.json").extra["reprojection_rmse_px"] < 1.0
+
+
+def test_model_projects_onto_the_face_and_matches_the_scan(run):
+    """The written head is in the cameras' frame: aligned by camera centres only (no ICP),
+    its face-region RMS against the scan is small (loose bound for this small setting)."""
+    root, result, *_ = run
+    truth = read_cameras(root / "ds" / "cameras.json")
+    views = sorted(truth.views)
+    to_truth = fit_similarity(np.array([result.cameras.views[v].centre for v in views]),
+                              np.array([truth.views[v].centre for v in views]))
+    model = read_mesh(root / "out" / "head.ply")
+    model.vertices = o3d.utility.Vector3dVector(to_truth.apply(np.asarray(model.vertices)))
+    scan, lm = read_mesh(root / "ds" / "scan.ply"), read_landmarks(root / "ds" / "landmarks.json")
+    model_lm = {k: to_truth.apply(v[None])[0] for k, v in result.landmarks.items()}
+    measured = evaluate(model, model_lm, scan, lm.points, lm.head_height, EvaluationParams(samples=50_000, refine=False))
+    assert measured.scan_to_model.rms < 0.04
+
+
+def test_resume_reuses_finished_stages(run):
+    root, result, *_ = run
+    messages = []
+    again = reconstruct(root / "ds" / "images", root / "ds" / "features.json", params=PARAMS,
+                        cache_dir=root / "out" / ".stages", resume=True, progress=messages.append)
+    assert sum("resumed" in m for m in messages) == 4
+    np.testing.assert_array_equal(np.asarray(again.mesh.vertices), np.asarray(result.mesh.vertices))
