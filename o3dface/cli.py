@@ -60,17 +60,31 @@ def run_demo(args) -> int:
     from .synth import SynthParams, load_subject, make_dataset
     dataset, recon, evaluation = args.out / "dataset", args.out / "reconstruction", args.out / "evaluation"
     say("[demo] rendering the sample subject's views")
-    make_dataset(load_subject("sample"), dataset,
+    subject = load_subject("sample")
+    make_dataset(subject, dataset,
                  SynthParams(views=9, yaw_deg=40.0, noise_px=0.5, size=parse_size(args.size), seed=0), progress=say)
     say("[demo] reconstructing from the images and clicks alone")
     written = _reconstruct(dataset, dataset / "features.json", args.generic, recon, resume=False)
     say("[demo] evaluating against the scan")
     result, pictures = _evaluate(recon / "head.ply", recon / "landmarks.json", dataset / "scan.ply",
                                  dataset / "landmarks.json", evaluation)
+    pictures["textured_comparison"] = _textured_comparison(recon, result, subject, evaluation / "model_and_subject.png")
     print(table1(result))
     for path in (*written.values(), *pictures.values()):
         print(f"wrote {path}")
     return 0
+
+
+def _textured_comparison(recon: Path, result, subject, path: Path) -> Path:
+    """The textured model beside the textured subject, in the subject's frame."""
+    import open3d as o3d
+    from .evaluate import face_region
+    from .figures import comparison_sheet
+    from .io import read_mesh
+    model = read_mesh(recon / "head.obj")
+    model.vertices = o3d.utility.Vector3dVector(result.alignment.apply(np.asarray(model.vertices)))
+    centre, radius = face_region(subject.landmarks.points, 1.6)
+    return comparison_sheet(model, subject.mesh, centre, radius, path)
 
 
 # ---------------------------------------------------------------- reconstruct

@@ -32,8 +32,10 @@ def view_row(mesh: o3d.geometry.TriangleMesh, centre: np.ndarray, radius: float,
 def comparison_sheet(model: o3d.geometry.TriangleMesh, scan: o3d.geometry.TriangleMesh,
                      centre: np.ndarray, radius: float, path: Path, size: int = 480, protect=()) -> Path:
     """The model (top row) and the scan (bottom row) from the front, three-quarter and
-    profile, framed alike, labelled; written as PNG."""
-    rows = [_label(view_row(m, centre, radius, size), name) for m, name in ((model, "model"), (scan, "scan"))]
+    profile, framed alike and cut to the framing sphere (`centre`, `radius`), labelled;
+    written as PNG."""
+    rows = [_label(view_row(_within(m, centre, radius), centre, radius, size), name)
+            for m, name in ((model, "model"), (scan, "scan"))]
     return write_image(path, np.vstack(rows), protect)
 
 
@@ -68,6 +70,21 @@ def histogram(values: np.ndarray, path: Path, label: str, bins: int = 40, size=(
     stats = f"{label}: n={len(values)}  RMS={np.sqrt(np.mean(values ** 2)):.4f}  median={np.median(values):.4f}"
     cv2.putText(image, stats, (margin, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     return write_image(path, image, protect)
+
+
+def _within(mesh: o3d.geometry.TriangleMesh, centre: np.ndarray, radius: float) -> o3d.geometry.TriangleMesh:
+    """A copy of `mesh` without the triangles that reach outside the sphere."""
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    outside = (np.linalg.norm(V[F] - centre, axis=2) > radius).any(axis=1)
+    kept = o3d.geometry.TriangleMesh(mesh.vertices, o3d.utility.Vector3iVector(F[~outside]))
+    if mesh.has_triangle_uvs() and mesh.has_textures():  # carry the UVs of the triangles kept
+        uvs = np.asarray(mesh.triangle_uvs).reshape(-1, 3, 2)[~outside].reshape(-1, 2)
+        kept.triangle_uvs = o3d.utility.Vector2dVector(uvs)
+        kept.textures = [t for t in mesh.textures if not t.is_empty()][:1]
+        kept.triangle_material_ids = o3d.utility.IntVector(np.zeros(int((~outside).sum()), np.int32))
+    elif mesh.has_vertex_colors():
+        kept.vertex_colors = mesh.vertex_colors
+    return kept
 
 
 def _colour_map(x: np.ndarray) -> np.ndarray:
