@@ -6,6 +6,7 @@ and translation). The similarity that best maps the generic head's labelled vert
 onto S1 (Umeyama) gives the head frame; its inverse brings S1 and S2 into it, where the
 bands are horizontal and the extents run along the head's axes. There the filters run
 in order: global scaling -> local scaling (4 bands) -> coarse springs (S1 as handles) ->
+smooth fit (the whole mesh bent towards S2 as soft constraints; S2's outliers set aside) ->
 fine deformation (S2: move, insert with the modified Delaunay cavity, or reject) ->
 mesh improvement (the labelled vertices kept fixed). The result is mapped back into the
 frame of S1; the report keeps that head-frame similarity (the texture stage needs the
@@ -25,6 +26,7 @@ from .filters.cavity import CavityParams, CavityReport, insert_points
 from .filters.improve import ImproveParams, ImproveReport, improve_mesh
 from .filters.quality import make_mesh, mesh_arrays
 from .filters.scale import GlobalScaleParams, ScaleReport, scale_global, scale_local
+from .filters.smooth import SmoothFitParams, SmoothFitReport, smooth_fit
 from .filters.springs import SpringParams, SpringReport, spring_deform
 from .head import GenericHead
 from .transforms import Similarity, fit_similarity
@@ -47,6 +49,7 @@ class DeformParams:
     global_scale: GlobalScaleParams = field(default_factory=GlobalScaleParams)
     local_scale: bool = True
     springs: SpringParams = field(default_factory=SpringParams)
+    smooth: SmoothFitParams | None = field(default_factory=SmoothFitParams)
     cavity: CavityParams = field(default_factory=_fine_defaults)
     improve: ImproveParams = field(default_factory=lambda: ImproveParams(rounds=3))
 
@@ -61,6 +64,7 @@ class DeformReport:
     global_scale: ScaleReport
     local_scale: ScaleReport | None
     springs: SpringReport
+    smooth: SmoothFitReport | None
     cavity: CavityReport
     improve: ImproveReport
     seconds: dict[str, float]
@@ -68,8 +72,9 @@ class DeformReport:
     def summary(self) -> dict:
         """The counts and quality a log or report.json shows."""
         c, q0, q1 = self.cavity, self.global_scale.quality_before, self.improve.quality_after
+        outliers = 0 if self.smooth is None else self.smooth.n_outliers
         return {"head_frame": self.head_frame.as_dict(),
-                "s2": {"points": c.n_points, "moved": c.moved, "inserted": c.inserted,
+                "s2": {"points": c.n_points + outliers, "outliers": outliers, "moved": c.moved, "inserted": c.inserted,
                        "face_splits": c.face_splits, "rejected_far": c.rejected_far,
                        "rejected_curvature": c.rejected_curvature,
                        "rejected_visibility": c.rejected_visibility,
@@ -97,7 +102,12 @@ def deform(generic: GenericHead, s1: Mapping[str, np.ndarray], s2: np.ndarray, *
         mesh, local_report = _timed(seconds, "local_scale", scale_local, mesh, generic.labels, s1_head)
     mesh, spring_report = _timed(seconds, "springs", spring_deform, mesh, index,
                                  to_head.apply(s1_points), params=params.springs)
-    mesh, cavity_report = _timed(seconds, "cavity", insert_points, mesh, to_head.apply(s2),
+    s2_head, smooth_report = to_head.apply(s2), None
+    if params.smooth is not None:
+        mesh, smooth_report = _timed(seconds, "smooth", smooth_fit, mesh, s2_head, fixed=index,
+                                     params=params.smooth)
+        s2_head = s2_head[smooth_report.inliers]
+    mesh, cavity_report = _timed(seconds, "cavity", insert_points, mesh, s2_head,
                                  params=params.cavity, fixed=index)
     mesh, improve_report = _timed(seconds, "improve", improve_mesh, mesh, params=params.improve,
                                   fixed=index)
@@ -105,7 +115,7 @@ def deform(generic: GenericHead, s1: Mapping[str, np.ndarray], s2: np.ndarray, *
     vertices, triangles = mesh_arrays(mesh)
     seconds["total"] = time.perf_counter() - start
     return make_mesh(head_frame.apply(vertices), triangles), DeformReport(
-        head_frame, labels, global_report, local_report, spring_report, cavity_report,
+        head_frame, labels, global_report, local_report, spring_report, smooth_report, cavity_report,
         improve_report, seconds)
 
 

@@ -23,7 +23,7 @@ import open3d as o3d
 from .calib.calibrate import CalibrationParams, calibrate
 from .deform import DeformParams, deform
 from .errors import DegenerateInputError, InputError
-from .features import TrackParams, build_tracks
+from .features import MatchParams, TrackParams, build_tracks
 from .head import load_generic
 from .labels import BAND_BOUNDARIES
 from .io import Cameras, Features, View, read_features, read_images
@@ -37,9 +37,13 @@ STAGES = ("features", "calibration", "deformation", "texture")
 @dataclass(frozen=True)
 class ReconstructParams:
     """generic: "coarse", "dense" or a mesh path; max_point_error_px: S2 points whose
-    reprojection error exceeds it are left out of the deformation."""
+    reprojection error exceeds it are left out of the deformation. The S2 corners are
+    sought in the S1 hull grown by 0.45 (up onto the forehead and out to the face's
+    sides) down to 3e-4 x the strongest response (low-texture skin): more points where
+    the deformation otherwise keeps the generic head's shape."""
     generic: str = "dense"
-    features: TrackParams = field(default_factory=TrackParams)
+    features: TrackParams = field(default_factory=lambda: TrackParams(
+        matches=MatchParams(margin=0.45, quality=0.0003)))
     calibration: CalibrationParams = field(default_factory=CalibrationParams)
     deform: DeformParams = field(default_factory=DeformParams)
     texture: TextureParams = field(default_factory=TextureParams)

@@ -8,7 +8,8 @@ shortest edge of those a flip cannot fix (needles). The smoothing moves each int
 vertex towards the centroid of its neighbours but keeps it on its one-ring: the target
 is mapped to its closest point on the vertex's own facets, i.e. expressed in barycentric
 coordinates of one of them, so the surface does not shrink; flips after each sweep keep
-the triangulation Delaunay. Vertices named `fixed` (the labelled ones) neither move nor
+the triangulation Delaunay. After the last smoothing, flips and collapses alone repeat
+until no needle is left (the smoothing can leave one behind). Vertices named `fixed` (the labelled ones) neither move nor
 go away; the report's `vertex_map` follows every input vertex to its output index.
 """
 from __future__ import annotations
@@ -70,8 +71,14 @@ def improve_mesh(mesh: o3d.geometry.TriangleMesh, *, params: ImproveParams = Imp
                                                    pinned)
         collapses += n
         vertices = smooth_on_one_rings(vertices, triangles, params.smoothing_step, pinned)
-    triangles, n = flip_to_delaunay(vertices, triangles, params.flip_max_dihedral_deg)
-    flips += n
+    for _ in range(params.rounds):
+        triangles, n = flip_to_delaunay(vertices, triangles, params.flip_max_dihedral_deg)
+        flips += n
+        vertices, triangles, n = collapse_needles(vertices, triangles, params.max_radius_edge_ratio,
+                                                   pinned)
+        collapses += n
+        if n == 0:
+            break
     used = np.unique(triangles)
     renumber = np.full(len(vertices), -1)
     renumber[used] = np.arange(len(used))
