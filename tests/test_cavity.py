@@ -1,4 +1,6 @@
 """Fine deformation (filters/cavity.py): moves, insertions and the modified cavity."""
+import hashlib
+
 import numpy as np
 import open3d as o3d
 import pytest
@@ -6,6 +8,8 @@ import pytest
 from o3dface.errors import InputError
 from o3dface.filters.cavity import CavityParams, insert_points
 from o3dface.filters.quality import mesh_arrays, triangle_normals
+from o3dface.filters.springs import SpringParams
+from o3dface.head import load_generic
 
 
 def _sphere(subdivisions=2):
@@ -95,3 +99,60 @@ def test_modified_cavity_avoids_the_fold_the_plain_cavity_makes_at_a_spike(frac,
 def test_bad_points_raise_input_error():
     with pytest.raises(InputError):
         insert_points(_sphere(), np.zeros((4, 2)))
+
+
+def _near_surface(mesh, n, seed, noise):
+    """n points on `mesh`, area-weighted, plus isotropic normal noise (sd `noise`)."""
+    v, t = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    rng = np.random.default_rng(seed)
+    area = np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1)
+    f = rng.choice(len(t), n, p=area / area.sum())
+    w = rng.dirichlet(np.ones(3), n)
+    return np.einsum("nk,nkd->nd", w, v[t[f]]) + rng.normal(0, noise, (n, 3))
+
+
+def _fingerprint(mesh):
+    """(hash of the triangles as a set, each rotated to start at its least vertex;
+    a fixed random weighting of the vertex coordinates)."""
+    v, t = np.asarray(mesh.vertices), np.asarray(mesh.triangles).astype(np.int64)
+    first = np.argmin(t, axis=1)[:, None]
+    t = np.take_along_axis(t, (first + np.arange(3)) % 3, axis=1)
+    t = t[np.lexsort(t.T[::-1])]
+    weights = np.random.default_rng(7).normal(size=v.shape)
+    return hashlib.sha1(t.tobytes()).hexdigest()[:16], float((v * weights).sum())
+
+
+# Computed with the earlier numpy-per-insertion implementation of the same algorithm:
+# (moved, inserted, face_splits, rejected_far, rejected_curvature, rejected_visibility,
+#  rejected_fixed), vertex count, triangle count, fingerprint.
+_REFERENCE = {
+    "dense_default": ((263, 662, 17, 0, 74, 1, 0), 2064, 4040, ("878493f803fd6716", 575.8761806921452)),
+    "dense_fine": ((995, 0, 0, 0, 0, 0, 5), 1402, 2716, ("c71feefed3872c9b", 277.6341447146332)),
+    "sphere_plain": ((106, 194, 0, 0, 0, 0, 0), 356, 708, ("216701f0ce190c80", -39.16799368625345)),
+    "sphere_modified": ((104, 182, 19, 0, 14, 0, 0), 344, 684, ("61d8f6c3e8613c13", 11.058177811140157)),
+}
+
+
+def _reference_case(name):
+    if name.startswith("sphere"):
+        mesh = _sphere()
+        return mesh, _near_surface(mesh, 300, 2, 0.01), CavityParams(modified=name.endswith("modified")), ()
+    head = load_generic("dense")
+    fixed = sorted(head.labels.values())
+    if name == "dense_default":
+        return head.mesh, _near_surface(head.mesh, 1000, 0, 0.05), CavityParams(), fixed
+    params = CavityParams(move_radius=1.0, max_distance=2.0, springs=SpringParams(rings=10))
+    return head.mesh, _near_surface(head.mesh, 1000, 1, 0.05), params, fixed
+
+
+@pytest.mark.parametrize("name", sorted(_REFERENCE))
+def test_result_matches_the_reference_implementation(name):
+    mesh, points, params, fixed = _reference_case(name)
+    result, r = insert_points(mesh, points, params=params, fixed=fixed)
+    counts, n_vertices, n_triangles, (triangle_hash, vertex_sum) = _REFERENCE[name]
+    assert (r.moved, r.inserted, r.face_splits, r.rejected_far, r.rejected_curvature,
+            r.rejected_visibility, r.rejected_fixed) == counts
+    assert (len(result.vertices), len(result.triangles)) == (n_vertices, n_triangles)
+    got_hash, got_sum = _fingerprint(result)
+    assert got_hash == triangle_hash
+    assert got_sum == pytest.approx(vertex_sum, rel=1e-9, abs=1e-9)

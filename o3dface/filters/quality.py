@@ -114,8 +114,9 @@ def edge_faces(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
 def is_oriented(triangles: np.ndarray) -> bool:
     """True if no directed edge appears twice (neighbours traverse shared edges oppositely)."""
-    directed = np.stack([triangles, np.roll(triangles, -1, axis=1)], axis=2).reshape(-1, 2)
-    return len(np.unique(directed, axis=0)) == len(directed)
+    base = int(triangles.max(initial=0)) + 1
+    keys = (triangles * base + np.roll(triangles, -1, axis=1)).ravel()
+    return len(np.unique(keys)) == len(keys)
 
 
 def measure(mesh: o3d.geometry.TriangleMesh) -> QualityReport:
@@ -123,16 +124,51 @@ def measure(mesh: o3d.geometry.TriangleMesh) -> QualityReport:
     vertices, triangles = mesh_arrays(mesh)
     ratio = radius_edge_ratios(vertices, triangles)
     finite = ratio[np.isfinite(ratio)]
-    pairs = np.asarray(mesh.get_self_intersecting_triangles())
     return QualityReport(
         n_vertices=len(vertices), n_triangles=len(triangles),
         edge_manifold=bool(mesh.is_edge_manifold(allow_boundary_edges=True)),
         vertex_manifold=bool(mesh.is_vertex_manifold()),
         oriented=is_oriented(triangles),
-        self_intersecting_pairs=int(len(pairs)),
+        self_intersecting_pairs=self_intersecting_pairs(vertices, triangles),
         degenerate_triangles=int(np.count_nonzero(~np.isfinite(ratio))),
         max_radius_edge_ratio=float(ratio.max()),
         mean_radius_edge_ratio=float(finite.mean()) if len(finite) else float("inf"),
         fraction_above_sqrt2=float(np.mean(ratio > np.sqrt(2.0))),
         fraction_above_2=float(np.mean(ratio > 2.0)),
         min_angle_deg=float(np.degrees(corner_angles(vertices, triangles).min())))
+
+
+def self_intersecting_pairs(vertices: np.ndarray, triangles: np.ndarray, leaf: int = 256) -> int:
+    """Number of pairs of triangles that share no vertex and intersect (Open3D's test).
+
+    Open3D tests all m^2 pairs; here the triangles are first split in halves at the
+    median of their bounding boxes' centres along the longest axis (a triangle whose box
+    straddles the split goes to both halves, so every pair whose boxes touch meets in
+    some part) and Open3D tests the pairs within each part of at most `leaf` triangles:
+    the same pairs, found in about m log m time."""
+    corners = vertices[triangles]
+    low, high = corners.min(axis=1), corners.max(axis=1)
+    stack, found = [np.arange(len(triangles))], [np.zeros((0, 2), np.int64)]
+    while stack:
+        ids = stack.pop()
+        if len(ids) > leaf:
+            extent = high[ids].max(axis=0) - low[ids].min(axis=0)
+            axis = int(np.argmax(extent))
+            middle = np.median(low[ids, axis] + high[ids, axis]) / 2
+            left, right = ids[low[ids, axis] <= middle], ids[high[ids, axis] >= middle]
+            if max(len(left), len(right)) < 0.75 * len(ids):
+                stack += [left, right]
+                continue
+        found.append(_intersecting_pairs(vertices, triangles[ids], ids))
+    pairs = np.concatenate(found)
+    return int(len(np.unique(pairs[:, 0] * len(triangles) + pairs[:, 1])))
+
+
+def _intersecting_pairs(vertices: np.ndarray, triangles: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """(k, 2) sorted ids of the intersecting pairs among `triangles` (their ids `ids`)."""
+    used, local = np.unique(triangles, return_inverse=True)
+    local = local.reshape(-1, 3).astype(np.int32)
+    sub = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices[used]),
+                                    o3d.utility.Vector3iVector(local))
+    pairs = np.asarray(sub.get_self_intersecting_triangles(), dtype=np.int64).reshape(-1, 2)
+    return np.sort(ids[pairs], axis=1)
