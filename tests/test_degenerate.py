@@ -1,0 +1,43 @@
+"""Degenerate acquisitions get a clear error, not a wrong camera."""
+import numpy as np
+import pytest
+
+from o3dface.calib import calibrate
+from o3dface.calib.observations import Observations
+from o3dface.cli import main
+from o3dface.errors import DegenerateInputError
+from o3dface.synth import SynthParams, load_subject, make_dataset
+
+
+@pytest.fixture(scope="module")
+def sample():
+    return load_subject("sample")
+
+
+@pytest.mark.parametrize("views, yaw, problem", [
+    (1, 0.0, "at least 3 views"),
+    (4, 0.0, ""),      # all views identical
+    (3, 1.0, ""),      # 3 views within 2 degrees
+])
+def test_degenerate_motion_is_refused_on_one_line(capsys, tmp_path, sample, views, yaw, problem):
+    make_dataset(sample, tmp_path / "ds", SynthParams(views=views, yaw_deg=yaw, size=(384, 384)))
+    assert main(["calibrate", str(tmp_path / "ds"), "--out", str(tmp_path / "out" / "cameras.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("o3dface: error: ") and "\n" not in err and problem in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_collinear_points_are_refused():
+    rng = np.random.default_rng(0)
+    line = np.outer(np.linspace(-1, 1, 30), [0.3, 1.0, 0.2]) + [0.0, 0.0, 5.0]
+    views, tracks, xy = [], [], []
+    for v, yaw in enumerate(np.radians([-20, -10, 0, 10, 20])):
+        R = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]])
+        cam = (line - [0, 0, 5]) @ R.T + [0, 0, 5]
+        pix = 800 * cam[:, :2] / cam[:, 2:] + 320 + rng.normal(0, 0.1, (30, 2))
+        views += [v] * 30
+        tracks += list(range(30))
+        xy.append(pix)
+    obs = Observations.from_arrays(views, tracks, np.vstack(xy))
+    with pytest.raises(DegenerateInputError):
+        calibrate(obs, (640, 640))
