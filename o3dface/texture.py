@@ -105,41 +105,58 @@ def _texel_points(scene, head_frame: Similarity, y_range, size: int):
 
 
 def _view_contribution(scene, cameras: Cameras, name: str, image: np.ndarray, points, normals, hit, params):
-    """Weight (size, size) and colour (size, size, 3) that view `name` gives each texel."""
+    """Weight (size, size) and colour (size, size, 3) that view `name` gives each texel;
+    only the texels whose ray met the surface are looked at."""
     view = cameras.views[name]
-    flat_p, flat_n, flat_hit = points.reshape(-1, 3), normals.reshape(-1, 3), hit.ravel()
-    to_camera = view.centre - flat_p
+    idx = np.flatnonzero(hit.ravel())
+    p, n = points.reshape(-1, 3)[idx], normals.reshape(-1, 3)[idx]
+    to_camera = view.centre - p
     distance = np.linalg.norm(to_camera, axis=1)
-    cosine = np.einsum("ij,ij->i", flat_n, to_camera) / np.maximum(distance, 1e-12)
-    pixels = cameras.project(name, flat_p)
+    cosine = np.einsum("ij,ij->i", n, to_camera) / np.maximum(distance, 1e-12)
+    pixels = cameras.project(name, p)
     h, w = image.shape[:2]
     inside = (pixels[:, 0] >= 0) & (pixels[:, 0] <= w - 1) & (pixels[:, 1] >= 0) & (pixels[:, 1] <= h - 1)
-    candidate = flat_hit & inside & (cosine > params.min_cosine)
-    seen = np.zeros_like(candidate)
-    idx = np.flatnonzero(candidate)
-    rays = np.hstack([np.repeat(view.centre[None], len(idx), 0), -to_camera[idx] / distance[idx, None]])
+    candidate = np.flatnonzero(inside & (cosine > params.min_cosine))
+    rays = np.hstack([np.repeat(view.centre[None], len(candidate), 0), -to_camera[candidate] / distance[candidate, None]])
     first = scene.cast_rays(_tensor(rays))["t_hit"].numpy().astype(float)
-    seen[idx] = np.abs(first - distance[idx]) <= params.depth_tolerance * distance[idx]
+    seen = np.zeros(len(idx), bool)
+    seen[candidate] = np.abs(first - distance[candidate]) <= params.depth_tolerance * distance[candidate]
     edge = _silhouette_distance(scene, cameras, name, (w, h))
     px = np.clip(np.rint(pixels), 0, [w - 1, h - 1]).astype(int)
     feather = np.clip(edge[px[:, 1], px[:, 0]] / params.feather_px, 0.0, 1.0)
     squareness = np.clip((cosine - params.min_cosine) / (1 - params.min_cosine), 0.0, 1.0) ** params.cosine_power
-    weight = np.where(seen, squareness * _smoothstep(feather), 0.0)
-    maps = pixels.astype(np.float32).reshape(points.shape[0], points.shape[1], 2)
-    colour = cv2.remap(image, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return weight.reshape(hit.shape), colour.astype(float)
+    weight = np.zeros(hit.size)
+    weight[idx] = np.where(seen, squareness * _smoothstep(feather), 0.0)
+    colour = np.zeros((hit.size, 3))
+    colour[idx] = _bilinear_at(image, pixels)
+    return weight.reshape(hit.shape), colour.reshape(*hit.shape, 3)
 
 
-def _silhouette_distance(scene, cameras: Cameras, name: str, size) -> np.ndarray:
-    """Each pixel's distance (px) to the edge of the mesh's silhouette in view `name`."""
+def _bilinear_at(image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """(n, 3) float colours of `image` at (n, 2) pixel positions (bilinear, edges clamped);
+    the points go through cv2.remap as rows of 1,024 (it takes maps under 32,767 wide)."""
+    n = len(pixels)
+    rows = -(-n // 1024)
+    maps = np.zeros((rows * 1024, 2), np.float32)
+    maps[:n] = pixels
+    maps = maps.reshape(rows, 1024, 2)
+    sampled = cv2.remap(image, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return sampled.reshape(-1, image.shape[2])[:n].astype(float)
+
+
+def _silhouette_distance(scene, cameras: Cameras, name: str, size, step: int = 4) -> np.ndarray:
+    """Each pixel's distance (px) to the edge of the mesh's silhouette in view `name`:
+    rays cast through every `step`-th pixel, a distance transform, scaled back up (the
+    feather it serves is many pixels wide, so a coarse silhouette is enough)."""
     w, h = size
     view = cameras.views[name]
-    u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
-    rays_cam = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3) @ np.linalg.inv(cameras.K).T
-    rays_world = rays_cam @ view.R
-    origins = np.repeat(view.centre[None], len(rays_world), 0)
-    mask = np.isfinite(scene.cast_rays(_tensor(np.hstack([origins, rays_world])))["t_hit"].numpy())
-    return cv2.distanceTransform(mask.reshape(h, w).astype(np.uint8), cv2.DIST_L2, 5)
+    u, v = np.meshgrid(np.arange(0, w, step, dtype=float), np.arange(0, h, step, dtype=float))
+    pixels = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3)
+    directions = np.einsum("ji,jk,nk->ni", view.R, np.linalg.inv(cameras.K), pixels)
+    origins = np.repeat(view.centre[None], len(directions), 0)
+    mask = np.isfinite(scene.cast_rays(_tensor(np.hstack([origins, directions])))["t_hit"].numpy())
+    coarse = cv2.distanceTransform(mask.reshape(u.shape).astype(np.uint8), cv2.DIST_L2, 5) * step
+    return cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:

@@ -21,7 +21,7 @@ class Similarity:
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         """(n, 3) -> (n, 3)."""
-        return self.scale * np.asarray(points, float) @ self.R.T + self.t
+        return self.scale * np.einsum("ij,nj->ni", self.R, np.asarray(points, float)) + self.t
 
     def compose(self, first: "Similarity") -> "Similarity":
         """The map `self` after `first`."""
