@@ -17,6 +17,7 @@ import numpy as np
 import open3d as o3d
 
 from .errors import InputError
+from .raycasting import float_tensor, mesh_scene
 from .transforms import Similarity, fit_similarity
 
 # Table 1's regions, as the pairs of labels whose joining lines carry their test points.
@@ -94,7 +95,7 @@ def evaluate(model: o3d.geometry.TriangleMesh, model_landmarks: dict[str, np.nda
     centre, radius = face_region(lm, params.face_radius)
     s2m = _face_distances(scan_n, model_n, centre, radius, params)
     m2s = _face_distances(model_n, scan_n, centre, radius, params)
-    vertex_err = _scene(scan_n).compute_distance(_tensor(model_v)).numpy().astype(float)
+    vertex_err = mesh_scene(scan_n).compute_distance(float_tensor(model_v)).numpy().astype(float)
     return Evaluation(table, counts, DistanceStats.of(s2m), DistanceStats.of(m2s),
                       float(max(s2m.max(), m2s.max())), alignment, norm, vertex_err)
 
@@ -170,13 +171,13 @@ def _front_depth(mesh, points: np.ndarray) -> np.ndarray:
     """z of the first surface hit by a ray cast along -z through each point's (x, y); nan on a miss."""
     top = np.asarray(mesh.vertices)[:, 2].max() + 1.0
     rays = np.hstack([points[:, :2], np.full((len(points), 1), top), np.tile([0.0, 0.0, -1.0], (len(points), 1))])
-    hit = _scene(mesh).cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy().astype(float)
+    hit = mesh_scene(mesh).cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy().astype(float)
     return np.where(np.isfinite(hit), top - hit, np.nan)
 
 
 def _face_distances(sampled, target, centre, radius, params) -> np.ndarray:
     points = np.asarray(_face_cloud(sampled, centre, radius, params.samples, params.seed).points)
-    return _scene(target).compute_distance(_tensor(points)).numpy().astype(float)
+    return mesh_scene(target).compute_distance(float_tensor(points)).numpy().astype(float)
 
 
 def _face_cloud(mesh, centre, radius, n, seed) -> o3d.geometry.PointCloud:
@@ -194,23 +195,13 @@ def _mesh(vertices, triangles) -> o3d.geometry.TriangleMesh:
     return mesh
 
 
-def _scene(mesh) -> o3d.t.geometry.RaycastingScene:
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(_tensor(np.asarray(mesh.vertices)), o3d.core.Tensor(np.asarray(mesh.triangles).astype(np.uint32)))
-    return scene
-
-
-def _tensor(points: np.ndarray) -> o3d.core.Tensor:
-    return o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
-
-
 def surface_distances(sampled: o3d.geometry.TriangleMesh, target: o3d.geometry.TriangleMesh,
                       samples: int, seed: int = 0) -> DistanceStats:
     """One-way distances from `samples` uniform points on `sampled` to `target`'s surface
     (Open3D RaycastingScene), in the meshes' units: the figure pymeshlab's Hausdorff
     filter computes, and `reference_distances` checks."""
     points = uniform_surface_points(sampled, samples, np.random.default_rng(seed))
-    return DistanceStats.of(_scene(target).compute_distance(o3d.core.Tensor(points)).numpy().astype(float))
+    return DistanceStats.of(mesh_scene(target).compute_distance(o3d.core.Tensor(points)).numpy().astype(float))
 
 
 def uniform_surface_points(mesh: o3d.geometry.TriangleMesh, n: int, rng: np.random.Generator) -> np.ndarray:

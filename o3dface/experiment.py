@@ -20,6 +20,7 @@ from .deform import DeformParams, DeformReport, deform
 from .evaluate import Evaluation, EvaluationParams, evaluate, face_region
 from .head import GenericHead
 from .synth import Subject
+from .raycasting import raycasting_scene
 from .transforms import Similarity
 
 NOISE_CM = 0.05
@@ -67,9 +68,7 @@ def front_surface(mesh: o3d.geometry.TriangleMesh) -> o3d.geometry.TriangleMesh:
     eps = 1e-5 * float(np.ptp(V, axis=0).max())
     origins = probes.reshape(-1, 3) + [0.0, 0.0, eps]
     rays = np.hstack([origins, np.tile([0.0, 0.0, 1.0], (len(origins), 1))]).astype(np.float32)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(V.astype(np.float32), T.astype(np.uint32))
-    seen = ~np.isfinite(scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy())
+    seen = ~np.isfinite(raycasting_scene(V, T).cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy())
     keep = seen.reshape(4, -1).any(axis=0)
     front = o3d.geometry.TriangleMesh(mesh.vertices, o3d.utility.Vector3iVector(T[keep]))
     front.remove_unreferenced_vertices()

@@ -26,6 +26,7 @@ import open3d as o3d
 
 from .errors import MeshError
 from .io import write_image
+from .raycasting import raycasting_scene
 
 LIGHT_DIRECTION = np.array([0.35, 0.45, 1.0])  # camera axes, the way light travels: from the upper left behind the viewer
 
@@ -64,9 +65,7 @@ def raycast(mesh: o3d.geometry.TriangleMesh, K: np.ndarray, R: np.ndarray, t: np
     """Render `mesh` seen by the camera `K` (3, 3), `R` (3, 3), `t` (3,) by casting one ray
     through each pixel centre."""
     arrays = mesh_arrays(mesh)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(arrays["vertices"].astype(np.float32)),
-                        o3d.core.Tensor(arrays["triangles"].astype(np.uint32)))
+    scene = raycasting_scene(arrays["vertices"], arrays["triangles"])
     w, h = params.size
     rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
         o3d.core.Tensor(_open3d_intrinsics(K)), o3d.core.Tensor(extrinsic_matrix(R, t)), w, h)

@@ -23,6 +23,7 @@ from .errors import InputError, OutputError
 from .io import (Cameras, Features, Landmarks, View, read_landmarks, read_mesh, write_cameras,
                  write_features, write_image, write_landmarks, write_mesh)
 from .labels import LABELS
+from .raycasting import mesh_scene
 from .render import RenderParams, intrinsics, orbit_pose, raycast
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets"
@@ -121,8 +122,7 @@ def make_dataset(subject: Subject, out_dir: str | Path, params: SynthParams = Sy
     noise = rng.normal(0.0, params.noise_px, size=(params.views, len(LABELS), 2))
     points: dict[str, dict[str, np.ndarray]] = {label: {} for label in LABELS}
     render_params = RenderParams(params.size, lit=False)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(subject.mesh))
+    scene = mesh_scene(subject.mesh)
     for i, (name, view) in enumerate(sorted(cameras.views.items())):
         image = raycast(subject.mesh, cameras.K, view.R, view.t, render_params)
         write_image(out / "images" / name, image.color, protect)

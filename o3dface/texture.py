@@ -19,6 +19,7 @@ import open3d as o3d
 
 from .errors import InputError
 from .io import Cameras
+from .raycasting import float_tensor, mesh_scene
 from .transforms import Similarity
 
 
@@ -63,7 +64,7 @@ def cylindrical_texture(mesh: o3d.geometry.TriangleMesh, cameras: Cameras, image
     vertices = np.asarray(mesh.vertices)
     local = head_frame.inverse().apply(vertices)
     y_range = (local[:, 1].min(), local[:, 1].max())
-    scene = _scene(mesh)
+    scene = mesh_scene(mesh)
     points, normals, hit = _texel_points(scene, head_frame, y_range, params.size)
     total = np.zeros((params.size, params.size, 3))
     weight = np.zeros((params.size, params.size))
@@ -96,7 +97,7 @@ def _texel_points(scene, head_frame: Similarity, y_range, size: int):
     dir_local = np.stack([np.sin(T), np.zeros_like(T), np.cos(T)], axis=-1).reshape(-1, 3)
     origin = head_frame.apply(origin_local)
     direction = dir_local @ head_frame.R.T
-    ans = scene.cast_rays(_tensor(np.hstack([origin, direction])))
+    ans = scene.cast_rays(float_tensor(np.hstack([origin, direction])))
     t_hit = ans["t_hit"].numpy().astype(float)
     hit = np.isfinite(t_hit)
     points = origin + np.where(hit, t_hit, 0.0)[:, None] * direction
@@ -118,7 +119,7 @@ def _view_contribution(scene, cameras: Cameras, name: str, image: np.ndarray, po
     inside = (pixels[:, 0] >= 0) & (pixels[:, 0] <= w - 1) & (pixels[:, 1] >= 0) & (pixels[:, 1] <= h - 1)
     candidate = np.flatnonzero(inside & (cosine > params.min_cosine))
     rays = np.hstack([np.repeat(view.centre[None], len(candidate), 0), -to_camera[candidate] / distance[candidate, None]])
-    first = scene.cast_rays(_tensor(rays))["t_hit"].numpy().astype(float)
+    first = scene.cast_rays(float_tensor(rays))["t_hit"].numpy().astype(float)
     seen = np.zeros(len(idx), bool)
     seen[candidate] = np.abs(first - distance[candidate]) <= params.depth_tolerance * distance[candidate]
     edge = _silhouette_distance(scene, cameras, name, (w, h))
@@ -154,7 +155,7 @@ def _silhouette_distance(scene, cameras: Cameras, name: str, size, step: int = 4
     pixels = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3)
     directions = np.einsum("ji,jk,nk->ni", view.R, np.linalg.inv(cameras.K), pixels)
     origins = np.repeat(view.centre[None], len(directions), 0)
-    mask = np.isfinite(scene.cast_rays(_tensor(np.hstack([origins, directions])))["t_hit"].numpy())
+    mask = np.isfinite(scene.cast_rays(float_tensor(np.hstack([origins, directions])))["t_hit"].numpy())
     coarse = cv2.distanceTransform(mask.reshape(u.shape).astype(np.uint8), cv2.DIST_L2, 5) * step
     return cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR)
 
@@ -201,14 +202,3 @@ def _vertex_colours(mesh: o3d.geometry.TriangleMesh, texture: np.ndarray) -> np.
     y = np.clip((1 - uv[first, 1]) * size - 0.5, 0, size - 1).astype(np.float32)
     colours = cv2.remap(texture, x[None], y[None], cv2.INTER_LINEAR)[0]
     return np.clip(colours / 255.0, 0.0, 1.0)
-
-
-def _scene(mesh) -> o3d.t.geometry.RaycastingScene:
-    legacy = o3d.geometry.TriangleMesh(mesh.vertices, mesh.triangles)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(legacy))
-    return scene
-
-
-def _tensor(a: np.ndarray) -> o3d.core.Tensor:
-    return o3d.core.Tensor(np.ascontiguousarray(a, dtype=np.float32))

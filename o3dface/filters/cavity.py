@@ -40,6 +40,7 @@ import numpy as np
 import open3d as o3d
 
 from ..errors import InputError
+from ..raycasting import raycasting_scene
 from ._geometry import Vec, cross3, distance, dot, norm, segment_pierces, sub, triangle_ball
 from ._working import WorkingMesh
 from .quality import QualityReport, make_mesh, measure, mesh_arrays
@@ -169,9 +170,7 @@ def _spring_moves(vertices, triangles, nearest, targets, fixed, params) -> np.nd
 
 def _closest_triangles(vertices, triangles, points) -> tuple[np.ndarray, np.ndarray]:
     """Batch closest facet of each point and the distance to it (RaycastingScene)."""
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
-                        o3d.core.Tensor(triangles.astype(np.uint32)))
+    scene = raycasting_scene(vertices, triangles)
     query = o3d.core.Tensor(points.astype(np.float32))
     closest = scene.compute_closest_points(query)
     ids = closest["primitive_ids"].numpy().astype(np.int64)

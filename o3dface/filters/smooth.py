@@ -33,6 +33,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..errors import InputError
+from ..raycasting import raycasting_scene
 from .quality import QualityReport, edge_lengths, make_mesh, measure, mesh_arrays
 
 
@@ -155,8 +156,7 @@ def _smoothness(triangles: np.ndarray, rest_weights: np.ndarray) -> sp.csr_matri
 def _attach(vertices: np.ndarray, triangles: np.ndarray, points: np.ndarray):
     """Each point's closest surface point as a sparse (m, n) barycentric row, and the
     residuals t - p (m, 3)."""
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(vertices.astype(np.float32), triangles.astype(np.uint32))
+    scene = raycasting_scene(vertices, triangles)
     answer = scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))
     facet = answer["primitive_ids"].numpy().astype(np.int64)
     uv = answer["primitive_uvs"].numpy().astype(np.float64)
