@@ -134,7 +134,8 @@ def run_calibrate(args) -> int:
     from .calib.calibrate import calibrate
     from .features import build_tracks
     from .io import jsonable, read_features, refuse_overwrite, write_cameras, write_point_cloud
-    from .pipeline import _cameras, load_images
+    from .pipeline import ReconstructParams, _cameras, load_images
+    params = ReconstructParams()
     features = args.features or args.dir / "features.json"
     protect = (args.dir, features)
     refuse_overwrite(args.out, protect)
@@ -142,8 +143,8 @@ def run_calibrate(args) -> int:
     photos = load_images(images)
     size = next(iter(photos.values())).shape[1::-1]
     clicks = read_features(features, image_size=tuple(size), views=list(photos))
-    tracks = build_tracks(photos, clicks)
-    calibration = calibrate(tracks.observations(), tuple(size))
+    tracks = build_tracks(photos, clicks, params.features)
+    calibration = calibrate(tracks.observations(), tuple(size), params=params.calibration)
     cameras = _cameras(calibration, tracks.views, tuple(size))
     if args.colmap:
         from dataclasses import replace
