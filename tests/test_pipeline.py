@@ -82,3 +82,34 @@ def test_resume_reuses_finished_stages(run):
                         cache_dir=root / "out" / ".stages", resume=True, progress=messages.append)
     assert sum("resumed" in m for m in messages) == 4
     np.testing.assert_array_equal(np.asarray(again.mesh.vertices), np.asarray(result.mesh.vertices))
+
+
+def test_a_run_killed_while_writing_leaves_no_half_written_output(run):
+    """Kill `o3dface reconstruct` as soon as its first output appears: every output file
+    that exists is whole (writes are atomic), and a resumed run finishes the job."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    root = run[0]
+    out = root / "killed"
+    command = [sys.executable, "-m", "o3dface", "reconstruct", str(root / "ds"), "--generic", "coarse", "--out", str(out)]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while process.poll() is None and not (out / "head.obj").exists() and time.time() < deadline:
+        time.sleep(0.005)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    for path in out.glob("*"):
+        if path.suffix == ".json":
+            json.loads(path.read_text())
+        elif path.suffix in (".ply", ".obj", ".glb") and not path.name.startswith("points"):
+            assert len(o3d.io.read_triangle_mesh(str(path)).triangles) > 0, path
+        elif path.suffix == ".png":
+            assert read_image(path).size > 0
+    resumed = subprocess.run(command + ["--resume"], capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr
+    assert resumed.stderr.count("resumed from") == 4
+    assert read_mesh(out / "head.obj").has_textures()
