@@ -100,8 +100,15 @@ def select_reference_pair(obs: Observations, unit_px: float, params: ProjectiveP
             reasons.add("no two views differ by more than a homography (rotation too small, "
                         "views nearly the same, or coplanar points)")
         else:
-            F, inl = fundamental_ransac(xa, xb, params.ransac_px / unit_px,
-                                        params.ransac_confidence, params.seed)
+            try:
+                F, inl = fundamental_ransac(xa, xb, params.ransac_px / unit_px,
+                                            params.ransac_confidence, params.seed)
+            except DegenerateInputError as error:
+                reasons.add(error.problem)
+                continue
+            if inl.sum() < params.min_common:
+                reasons.add(f"fewer than {params.min_common} points agree with one fundamental matrix")
+                continue
             score = inl.sum() * min(parallax * unit_px / params.full_parallax_px, 1.0)
             if best is None or score > best[0]:
                 best = (score, a, b, F, inl, common)

@@ -1,0 +1,80 @@
+"""Self-calibration end to end on a small rendered dataset with a known camera: the
+sample subject, 9 views over ±40° of yaw, 640x640, 0.5 px click noise (seed 0), with the
+reconstruction's feature parameters. The renders are near-affine (a 50 mm lens), so the
+focal length is weakly determined at this size (measured: 1.0-1.5% over seeds); smaller
+configurations are refused rather than calibrated wrongly."""
+from __future__ import annotations
+
+import contextlib
+import io
+
+import numpy as np
+import pytest
+
+from o3dface.calib.calibrate import calibrate
+from o3dface.calib.observations import Observations
+from o3dface.errors import DegenerateInputError
+from o3dface.features import build_tracks
+from o3dface.io import read_cameras, read_features, read_images
+from o3dface.pipeline import ReconstructParams
+from o3dface.synth import SynthParams, load_subject, make_dataset
+
+
+@pytest.fixture(scope="module")
+def render(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("render")
+    params = SynthParams(views=9, yaw_deg=40.0, noise_px=0.5, size=(640, 640), seed=0)
+    with contextlib.redirect_stdout(io.StringIO()):
+        make_dataset(load_subject("sample"), folder, params)
+    truth = read_cameras(folder / "cameras.json")
+    photos = read_images(sorted((folder / "images").glob("*.png")))
+    clicks = read_features(folder / "features.json", image_size=tuple(truth.size), views=list(photos))
+    tracks = build_tracks(photos, clicks, ReconstructParams().features)
+    return truth, tracks, calibrate(tracks.observations(), tuple(truth.size))
+
+
+def _relative_rotation_errors(truth, R, views):
+    R_true = np.array([truth.views[v].R for v in views])
+    rel_true = np.einsum("bij,akj->abik", R_true, R_true)
+    rel_est = np.einsum("bij,akj->abik", R, R)
+    cos = (np.einsum("abji,abji->ab", rel_true, rel_est) - 1) / 2
+    return np.degrees(np.arccos(np.clip(cos, -1, 1)))[np.triu_indices(len(views), 1)]
+
+
+def test_every_view_is_calibrated_with_the_focal_within_three_percent(render):
+    truth, tracks, calibration = render
+    assert len(calibration.R) == len(truth.views) == 9
+    assert np.isfinite(calibration.R).all() and np.isfinite(calibration.t).all()
+    assert abs(calibration.K[0, 0] / truth.K[0, 0] - 1) < 0.03
+    np.testing.assert_allclose(calibration.K[:2, 2], truth.K[:2, 2], atol=1e-9)
+
+
+def test_relative_rotations_are_within_one_degree(render):
+    truth, tracks, calibration = render
+    assert np.median(_relative_rotation_errors(truth, calibration.R, tracks.views)) < 1.0
+
+
+def test_reprojection_rmse_is_below_one_pixel_for_s1_and_overall(render):
+    _, tracks, calibration = render
+    n_s1 = sum(label is not None for label in tracks.labels)
+    assert calibration.rmse < 1.0
+    assert np.sqrt(np.nanmean(calibration.point_errors[:n_s1] ** 2)) < 1.0
+    assert np.isfinite(calibration.points[n_s1:, 0]).sum() >= 100
+
+
+def test_a_view_sharing_too_few_points_is_refused(render):
+    truth, tracks, _ = render
+    obs = tracks.observations()
+    last = obs.view.max()
+    keep = (obs.view != last) | (obs.track < 4)
+    with pytest.raises(DegenerateInputError, match="fewer than 6"):
+        calibrate(obs.select(keep), tuple(truth.size))
+
+
+def test_shuffled_sightings_are_refused_not_calibrated(render):
+    truth, tracks, _ = render
+    obs = tracks.observations()
+    rng = np.random.default_rng(0)
+    scrambled = Observations(obs.view, obs.track, rng.permutation(obs.xy))
+    with pytest.raises(DegenerateInputError):
+        calibrate(scrambled, tuple(truth.size))
