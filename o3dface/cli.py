@@ -126,7 +126,12 @@ def add_calibrate(commands) -> None:
     p.add_argument("dir", type=Path, help="folder of photographs (or holding images/)")
     p.add_argument("--features", type=Path, help="features.json with the clicks (default: DIR/features.json)")
     p.add_argument("--out", required=True, type=Path, help="cameras.json to write (not inside DIR)")
-    p.add_argument("--colmap", action="store_true", help="also run pycolmap on the images and compare")
+    p.add_argument("--colmap", action="store_true",
+                   help="also run pycolmap on the images (its own SIFT and mapper) and its mapper on our "
+                        "matches, and compare both with ours")
+    p.add_argument("--free-principal-point", action="store_true",
+                   help="estimate the principal point too (default: held at the image centre) and report "
+                        "how well it is determined")
     p.set_defaults(run=run_calibrate)
 
 
@@ -134,8 +139,12 @@ def run_calibrate(args) -> int:
     from .calib.calibrate import calibrate
     from .features import build_tracks
     from .io import jsonable, read_features, refuse_overwrite, write_cameras, write_point_cloud
+    from dataclasses import replace
     from .pipeline import ReconstructParams, _cameras, load_images
     params = ReconstructParams()
+    if args.free_principal_point:
+        bundle = replace(params.calibration.bundle, free_principal_point=True)
+        params = replace(params, calibration=replace(params.calibration, bundle=bundle))
     features = args.features or args.dir / "features.json"
     protect = (args.dir, features)
     refuse_overwrite(args.out, protect)
@@ -146,16 +155,24 @@ def run_calibrate(args) -> int:
     tracks = build_tracks(photos, clicks, params.features)
     calibration = calibrate(tracks.observations(), tuple(size), params=params.calibration)
     cameras = _cameras(calibration, tracks.views, tuple(size))
+    std = calibration.report.intrinsic_std_px
+    cameras = replace(cameras, extra={**cameras.extra, "intrinsic_std_px": jsonable(dict(zip(("f", "cx", "cy"), std)))})
     if args.colmap:
-        from dataclasses import replace
-        from .calib.colmap import colmap_calibrate, compare
-        reference = colmap_calibrate(images, tracks.views)
-        cameras = replace(cameras, extra={**cameras.extra, "colmap": jsonable(compare(reference.cameras, cameras).summary())})
+        from .calib.colmap import colmap_calibrate, colmap_from_matches, compare
+        own = colmap_calibrate(images, tracks.views)
+        ours_matches = colmap_from_matches(tracks.observations(), tuple(size), tracks.views)
+        comparison = {"sift": compare(own.cameras, cameras).summary(),
+                      "our_matches": compare(ours_matches.cameras, cameras).summary()}
+        cameras = replace(cameras, extra={**cameras.extra, "colmap": jsonable(comparison)})
+        for name, c in comparison.items():
+            print(f"pycolmap ({name}): focal {c['focal_diff_pct']:+.2f}% from ours, relative rotations within "
+                  f"{c['relative_rotation_diff_deg_max']:.2f} deg")
     write_cameras(args.out, cameras, protect)
     points = calibration.points[np.isfinite(calibration.points).all(axis=1)]
     write_point_cloud(args.out.with_name("points.ply"), points, protect=protect)
-    print(f"K f = {cameras.K[0, 0]:.2f} px, principal point ({cameras.K[0, 2]:.1f}, {cameras.K[1, 2]:.1f}), "
-          f"{len(cameras.views)} views, {len(points)} points, reprojection RMSE {calibration.rmse:.3f} px")
+    print(f"K f = {cameras.K[0, 0]:.2f} px (std {std[0]:.1f}), principal point ({cameras.K[0, 2]:.1f}, "
+          f"{cameras.K[1, 2]:.1f}) (std {std[1]:.1f}, {std[2]:.1f}; nan: held), {len(cameras.views)} views, "
+          f"{len(points)} points, reprojection RMSE {calibration.rmse:.3f} px")
     print(f"wrote {args.out} and {args.out.with_name('points.ply')}")
     return 0
 

@@ -30,7 +30,7 @@ def render(tmp_path_factory):
     photos = read_images(sorted((folder / "images").glob("*.png")))
     clicks = read_features(folder / "features.json", image_size=tuple(truth.size), views=list(photos))
     tracks = build_tracks(photos, clicks, ReconstructParams().features)
-    return truth, tracks, calibrate(tracks.observations(), tuple(truth.size))
+    return truth, tracks, calibrate(tracks.observations(), tuple(truth.size), params=ReconstructParams().calibration), folder
 
 
 def _relative_rotation_errors(truth, R, views):
@@ -42,7 +42,7 @@ def _relative_rotation_errors(truth, R, views):
 
 
 def test_every_view_is_calibrated_with_the_focal_within_three_percent(render):
-    truth, tracks, calibration = render
+    truth, tracks, calibration, _ = render
     assert len(calibration.R) == len(truth.views) == 9
     assert np.isfinite(calibration.R).all() and np.isfinite(calibration.t).all()
     assert abs(calibration.K[0, 0] / truth.K[0, 0] - 1) < 0.03
@@ -50,12 +50,12 @@ def test_every_view_is_calibrated_with_the_focal_within_three_percent(render):
 
 
 def test_relative_rotations_are_within_one_degree(render):
-    truth, tracks, calibration = render
+    truth, tracks, calibration, _ = render
     assert np.median(_relative_rotation_errors(truth, calibration.R, tracks.views)) < 1.0
 
 
 def test_reprojection_rmse_is_below_one_pixel_for_s1_and_overall(render):
-    _, tracks, calibration = render
+    _, tracks, calibration, _ = render
     n_s1 = sum(label is not None for label in tracks.labels)
     assert calibration.rmse < 1.0
     assert np.sqrt(np.nanmean(calibration.point_errors[:n_s1] ** 2)) < 1.0
@@ -63,7 +63,7 @@ def test_reprojection_rmse_is_below_one_pixel_for_s1_and_overall(render):
 
 
 def test_a_view_sharing_too_few_points_is_refused(render):
-    truth, tracks, _ = render
+    truth, tracks, _, _ = render
     obs = tracks.observations()
     last = obs.view.max()
     keep = (obs.view != last) | (obs.track < 4)
@@ -72,9 +72,21 @@ def test_a_view_sharing_too_few_points_is_refused(render):
 
 
 def test_shuffled_sightings_are_refused_not_calibrated(render):
-    truth, tracks, _ = render
+    truth, tracks, _, _ = render
     obs = tracks.observations()
     rng = np.random.default_rng(0)
     scrambled = Observations(obs.view, obs.track, rng.permutation(obs.xy))
     with pytest.raises(DegenerateInputError):
         calibrate(scrambled, tuple(truth.size))
+
+
+def test_calibrate_command_writes_the_cameras_and_their_uncertainty(render, tmp_path, capsys):
+    from o3dface.cli import main
+    truth, _, calibration, folder = render
+    assert main(["calibrate", str(folder), "--free-principal-point", "--out", str(tmp_path / "cameras.json")]) == 0
+    written = read_cameras(tmp_path / "cameras.json")
+    assert set(written.views) == set(truth.views)
+    assert abs(written.K[0, 0] / truth.K[0, 0] - 1) < 0.03
+    std = written.extra["intrinsic_std_px"]
+    assert std["cy"] > 10 * std["cx"], "yaw-only motion leaves the principal point's height undetermined"
+    assert (tmp_path / "points.ply").is_file() and "reprojection RMSE" in capsys.readouterr().out
