@@ -65,19 +65,13 @@ def improve_mesh(mesh: o3d.geometry.TriangleMesh, *, params: ImproveParams = Imp
     pinned[np.asarray(fixed, dtype=np.int64)] = True
     flips = collapses = 0
     for _ in range(params.rounds):
-        triangles, n = flip_to_delaunay(vertices, triangles, params.flip_max_dihedral_deg)
-        flips += n
-        vertices, triangles, n = collapse_needles(vertices, triangles, params.max_radius_edge_ratio,
-                                                   pinned)
-        collapses += n
+        vertices, triangles, n_flips, n_collapses = _flip_and_collapse(vertices, triangles, pinned, params)
+        flips, collapses = flips + n_flips, collapses + n_collapses
         vertices = smooth_on_one_rings(vertices, triangles, params.smoothing_step, pinned)
-    for _ in range(params.rounds):
-        triangles, n = flip_to_delaunay(vertices, triangles, params.flip_max_dihedral_deg)
-        flips += n
-        vertices, triangles, n = collapse_needles(vertices, triangles, params.max_radius_edge_ratio,
-                                                   pinned)
-        collapses += n
-        if n == 0:
+    for _ in range(params.rounds):  # the last smoothing may leave needles: clear them
+        vertices, triangles, n_flips, n_collapses = _flip_and_collapse(vertices, triangles, pinned, params)
+        flips, collapses = flips + n_flips, collapses + n_collapses
+        if n_collapses == 0:
             break
     used = np.unique(triangles)
     renumber = np.full(len(vertices), -1)
@@ -86,6 +80,13 @@ def improve_mesh(mesh: o3d.geometry.TriangleMesh, *, params: ImproveParams = Imp
     return new_mesh, ImproveReport(flips=flips, collapses=collapses, vertex_map=renumber,
                                    seconds=time.perf_counter() - start,
                                    quality_before=measure(mesh), quality_after=measure(new_mesh))
+
+
+def _flip_and_collapse(vertices, triangles, pinned, params):
+    """One pass of Delaunay flips then needle collapses: (vertices, triangles, flips, collapses)."""
+    triangles, flips = flip_to_delaunay(vertices, triangles, params.flip_max_dihedral_deg)
+    vertices, triangles, collapses = collapse_needles(vertices, triangles, params.max_radius_edge_ratio, pinned)
+    return vertices, triangles, flips, collapses
 
 
 def flip_to_delaunay(vertices, triangles, max_dihedral_deg: float, sweeps: int = 50):
