@@ -84,3 +84,18 @@ def test_output_inside_the_input_folder_is_refused(capsys, dataset, tmp_path):
     assert main(["reconstruct", str(photos), "--out", str(photos / "result")]) == 2
     assert "refusing to write over the input" in capsys.readouterr().err
     assert snapshot(photos) == before
+
+
+def test_views_that_do_not_overlap_are_refused(capsys, dataset, tmp_path):
+    """The clicks are valid but the photographs share no content (unrelated textures)."""
+    import cv2
+    import numpy as np
+    photos = copy_of(dataset, tmp_path)
+    for i, image in enumerate(sorted((photos / "images").glob("*.png"))):
+        noise = np.random.default_rng(i).random((128, 128, 3)) * 255
+        cv2.imwrite(str(image), cv2.GaussianBlur(noise.astype(np.uint8), (0, 0), 2))
+    assert main(["reconstruct", str(photos), "--out", str(tmp_path / "out")]) == 2
+    *progress, error = capsys.readouterr().err.strip().splitlines()
+    assert all(line.startswith("[") for line in progress), "only progress lines before the error"
+    assert error.startswith("o3dface: error: ") and "points" in error and "Traceback" not in error
+    assert not list((tmp_path / "out").glob("head*")), "no model may be written"
