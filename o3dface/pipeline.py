@@ -13,7 +13,7 @@ import hashlib
 import pickle
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -71,8 +71,7 @@ def reconstruct(images, features, generic: str | None = None, *,
     name -> (h, w, 3) uint8) and `features` (a features.json path or Features)."""
     say = progress or (lambda message: print(message, file=sys.stderr, flush=True))
     if generic is not None:
-        params = ReconstructParams(generic, params.features, params.calibration, params.deform,
-                                   params.texture, params.max_point_error_px)
+        params = replace(params, generic=generic)
     photos = load_images(images)
     clicks = features if isinstance(features, Features) else read_features(
         features, image_size=_size(photos), views=list(photos))
