@@ -33,11 +33,12 @@ from .transforms import Similarity, fit_similarity
 
 
 def _fine_defaults() -> CavityParams:
-    """r = 1 mean edge: a point moves its nearest vertex, and 10 rings follow with the
-    springs, unless it falls in a facet far from every corner, where it is inserted;
-    tau = 2 edges. Measured (scripts/deform_demo.py): moving with wide spring support
-    follows the target more closely than a tent around an inserted point."""
-    return CavityParams(move_radius=1.0, max_distance=2.0, springs=SpringParams(rings=10))
+    """r = 0.2 mean edge: a point close to a vertex moves it, 10 rings following with the
+    springs; the others are inserted through the modified cavity, adding resolution
+    where S2 is dense; tau = 2 edges. Measured (scripts/deform_demo.py, ict:0..4 and the
+    sample, 3,000 S2 points): face RMS 0.0036-0.0042 but ict:3 0.0096, against
+    0.0047-0.0106 with r = 1 (moves only)."""
+    return CavityParams(move_radius=0.2, max_distance=2.0, springs=SpringParams(rings=10))
 
 
 @dataclass(frozen=True)
