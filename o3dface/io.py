@@ -12,6 +12,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -97,6 +98,18 @@ def atomic_path(path: str | Path, protect: tuple[Path, ...] = ()) -> Iterator[Pa
         os.replace(tmp_path, path)
     finally:
         tmp_path.unlink(missing_ok=True)
+
+
+def remove_stale_temporaries(folder: str | Path, names) -> None:
+    """Delete the temporary files `atomic_path` leaves behind for `names` in `folder`
+    when a run is killed mid-write (`.<stem>.<random><suffix>`), before writing anew."""
+    for name in names:
+        stem, suffix = Path(name).stem, Path(name).suffix
+        for stale in Path(folder).glob(f".{stem}.*{suffix}"):
+            if stale.is_dir():  # the OBJ writer stages its files in a folder
+                shutil.rmtree(stale, ignore_errors=True)
+            else:
+                stale.unlink(missing_ok=True)
 
 
 def refuse_overwrite(path: str | Path, protect) -> None:
@@ -437,11 +450,11 @@ def write_mesh(path: str | Path, mesh: o3d.geometry.TriangleMesh, protect=()) ->
 def _write_obj(path: Path, mesh, protect) -> Path:
     """OBJ + MTL + texture, each renamed into place; the OBJ last, so it never names a missing file."""
     refuse_overwrite(path, protect)
-    with tempfile.TemporaryDirectory(dir=path.parent if path.parent.exists() else None) as tmpdir:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent) as tmpdir:
         staged = Path(tmpdir) / path.name
         if not o3d.io.write_triangle_mesh(str(staged), mesh, write_ascii=True):
             raise OutputError(f"{path}: the mesh could not be written")
-        path.parent.mkdir(parents=True, exist_ok=True)
         _name_textures(Path(tmpdir), path.stem)
         companions = sorted(p for p in Path(tmpdir).iterdir() if p != staged)
         for p in companions:

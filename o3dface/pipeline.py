@@ -32,6 +32,8 @@ from .transforms import Similarity
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 STAGES = ("features", "calibration", "deformation", "texture")
+OUTPUT_NAMES = ("head.obj", "head.mtl", "head_texture.png", "head.ply", "head.glb", "cameras.json",
+                "points_s1.ply", "points_s2.ply", "landmarks.json", "report.json")
 
 
 @dataclass(frozen=True)
@@ -251,9 +253,11 @@ def write_outputs(result: Result, out: Path, protect=(), snapshot_size: int = 48
     points_s1.ply, points_s2.ply, landmarks.json (the labelled vertices), report.json,
     snapshots/ (front, three-quarter, profile, textured and plain, in the head frame)."""
     from .figures import view_row
-    from .io import (Landmarks, jsonable, write_cameras, write_image, write_json, write_landmarks,
-                     write_mesh, write_point_cloud)
+    from .io import (Landmarks, jsonable, remove_stale_temporaries, write_cameras, write_image, write_json,
+                     write_landmarks, write_mesh, write_point_cloud)
     out = Path(out)
+    remove_stale_temporaries(out, OUTPUT_NAMES)
+    remove_stale_temporaries(out / "snapshots", ("textured.png", "shape.png"))
     written = {"obj": write_mesh(out / "head.obj", result.mesh, protect),
                "ply": write_mesh(out / "head.ply", result.mesh, protect),
                "glb": write_mesh(out / "head.glb", result.mesh, protect),

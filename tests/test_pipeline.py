@@ -102,7 +102,7 @@ def test_a_run_killed_while_writing_leaves_no_half_written_output(run):
         time.sleep(0.005)
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
-    for path in out.glob("*"):
+    for path in out.glob("[!.]*"):  # names starting with "." are atomic_path's temporaries
         if path.suffix == ".json":
             json.loads(path.read_text())
         elif path.suffix in (".ply", ".obj", ".glb") and not path.name.startswith("points"):
@@ -113,3 +113,4 @@ def test_a_run_killed_while_writing_leaves_no_half_written_output(run):
     assert resumed.returncode == 0, resumed.stderr
     assert resumed.stderr.count("resumed from") == 4
     assert read_mesh(out / "head.obj").has_textures()
+    assert not [p.name for p in out.glob(".*") if p.is_file()], "a re-run clears the killed run's temporaries"
