@@ -140,7 +140,7 @@ def run_calibrate(args) -> int:
     from .features import build_tracks
     from .io import jsonable, read_features, refuse_overwrite, write_cameras, write_point_cloud
     from dataclasses import replace
-    from .pipeline import ReconstructParams, _cameras, load_images
+    from .pipeline import ReconstructParams, calibrated_cameras, load_images
     params = ReconstructParams()
     if args.free_principal_point:
         bundle = replace(params.calibration.bundle, free_principal_point=True)
@@ -154,7 +154,7 @@ def run_calibrate(args) -> int:
     clicks = read_features(features, image_size=tuple(size), views=list(photos))
     tracks = build_tracks(photos, clicks, params.features)
     calibration = calibrate(tracks.observations(), tuple(size), params=params.calibration)
-    cameras = _cameras(calibration, tracks.views, tuple(size))
+    cameras = calibrated_cameras(calibration, tracks.views, tuple(size))
     std = calibration.report.intrinsic_std_px
     cameras = replace(cameras, extra={**cameras.extra, "intrinsic_std_px": jsonable(dict(zip(("f", "cx", "cy"), std)))})
     if args.colmap:

@@ -17,6 +17,7 @@ import numpy as np
 import open3d as o3d
 
 from .errors import InputError
+from .filters.quality import make_mesh
 from .raycasting import float_tensor, mesh_scene
 from .transforms import Similarity, fit_similarity
 
@@ -89,8 +90,8 @@ def evaluate(model: o3d.geometry.TriangleMesh, model_landmarks: dict[str, np.nda
     model_v = alignment.apply(np.asarray(model.vertices)) * norm
     scan_v = np.asarray(scan.vertices) * norm
     lm = {k: np.asarray(v, float) * norm for k, v in scan_landmarks.items()}
-    model_n = _mesh(model_v, np.asarray(model.triangles))
-    scan_n = _mesh(scan_v, np.asarray(scan.triangles))
+    model_n = make_mesh(model_v, np.asarray(model.triangles))
+    scan_n = make_mesh(scan_v, np.asarray(scan.triangles))
     table, counts = depth_errors(model_n, scan_n, lm)
     centre, radius = face_region(lm, params.face_radius)
     s2m = _face_distances(scan_n, model_n, centre, radius, params)
@@ -134,7 +135,7 @@ def align(model, model_landmarks, scan, scan_landmarks, params: EvaluationParams
         return sim
     centre, radius = face_region({k: np.asarray(v, float) for k, v in scan_landmarks.items()},
                                  params.face_radius)
-    source = _face_cloud(_mesh(sim.apply(np.asarray(model.vertices)), np.asarray(model.triangles)),
+    source = _face_cloud(make_mesh(sim.apply(np.asarray(model.vertices)), np.asarray(model.triangles)),
                          centre, radius, 20_000, params.seed)
     target = _face_cloud(scan, centre, radius, 50_000, params.seed)
     icp = o3d.pipelines.registration.registration_icp(
@@ -187,12 +188,6 @@ def _face_cloud(mesh, centre, radius, n, seed) -> o3d.geometry.PointCloud:
     P, N = np.asarray(cloud.points), np.asarray(cloud.normals)
     keep = np.flatnonzero((np.linalg.norm(P - centre, axis=1) < radius) & (N[:, 2] > 0))
     return cloud.select_by_index(keep)
-
-
-def _mesh(vertices, triangles) -> o3d.geometry.TriangleMesh:
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
-    mesh.compute_triangle_normals()
-    return mesh
 
 
 def surface_distances(sampled: o3d.geometry.TriangleMesh, target: o3d.geometry.TriangleMesh,

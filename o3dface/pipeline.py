@@ -24,6 +24,7 @@ from .calib.calibrate import CalibrationParams, calibrate
 from .deform import DeformParams, deform
 from .errors import DegenerateInputError, InputError
 from .features import MatchParams, TrackParams, build_tracks
+from .filters.quality import make_mesh
 from .head import load_generic
 from .labels import BAND_BOUNDARIES
 from .io import Cameras, Features, View, read_features, read_images
@@ -85,12 +86,12 @@ def reconstruct(images, features, generic: str | None = None, *,
     calibration = run("calibration", (params.calibration,),
                       lambda: calibrate(tracks.observations(), _size(photos), params=params.calibration),
                       lambda c: f"K f={c.K[0, 0]:.1f} px, RMSE {c.rmse:.2f} px, {c.report.n_points} points")
-    cameras = _cameras(calibration, tracks.views, _size(photos))
+    cameras = calibrated_cameras(calibration, tracks.views, _size(photos))
     s1, s2 = _points(calibration, tracks, params.max_point_error_px)
     deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px),
                    lambda: _deform(generic_head, s1, s2, params.deform), _describe_deformation)
     vertices, triangles, deform_report = deformed
-    mesh = _mesh(vertices, triangles)
+    mesh = make_mesh(vertices, triangles)
     textured, texture_report = run("texture", (params.texture,),
                                    lambda: _texture(mesh, cameras, photos, deform_report.head_frame, params.texture),
                                    lambda t: f"{t[1].views_used} views, {t[1].texels_covered} texels seen")
@@ -144,7 +145,8 @@ def _size(photos: dict[str, np.ndarray]) -> tuple[int, int]:
     return w, h
 
 
-def _cameras(calibration, views: list[str], size) -> Cameras:
+def calibrated_cameras(calibration, views: list[str], size) -> Cameras:
+    """A `Calibration` as the Cameras of cameras.json, views named `views` (index order)."""
     extra = {"method": "self-calibration (absolute dual quadric, zero skew, unit aspect) + bundle adjustment",
              "reprojection_rmse_px": float(calibration.rmse)}
     return Cameras(size, calibration.K, {v: View(calibration.R[i], calibration.t[i]) for i, v in enumerate(views)}, extra)
@@ -172,12 +174,6 @@ def _texture(mesh, cameras, photos, head_frame, params):
     return _mesh_arrays(textured), report
 
 
-def _mesh(vertices, triangles) -> o3d.geometry.TriangleMesh:
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
-    mesh.compute_vertex_normals()
-    return mesh
-
-
 def _mesh_arrays(mesh) -> dict:
     return {"vertices": np.asarray(mesh.vertices).copy(), "triangles": np.asarray(mesh.triangles).copy(),
             "uvs": np.asarray(mesh.triangle_uvs).copy(), "texture": np.asarray(mesh.textures[0]).copy(),
@@ -185,7 +181,7 @@ def _mesh_arrays(mesh) -> dict:
 
 
 def _textured_mesh(arrays: dict) -> o3d.geometry.TriangleMesh:
-    mesh = _mesh(arrays["vertices"], arrays["triangles"])
+    mesh = make_mesh(arrays["vertices"], arrays["triangles"])
     mesh.triangle_uvs = o3d.utility.Vector2dVector(arrays["uvs"])
     mesh.textures = [o3d.geometry.Image(np.ascontiguousarray(arrays["texture"]))]
     mesh.triangle_material_ids = o3d.utility.IntVector(np.zeros(len(arrays["triangles"]), np.int32))

@@ -31,6 +31,7 @@ from o3dface.errors import InputError, MeshError, SchemaError
 from o3dface.io import (Landmarks, atomic_path, read_image, write_image, write_landmarks,
                         write_mesh, write_text)
 from o3dface.labels import LABELS, MIDLINE, MIRROR_PAIRS
+from o3dface.raycasting import mesh_scene
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -208,7 +209,7 @@ def range_scan_surface(surface: o3d.geometry.TriangleMesh, max_pitch_deg: float 
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     facet, ray = np.nonzero(normals @ directions.T > 0.05)
     lift = 1e-4 * np.linalg.norm(np.ptp(V, axis=0))
-    escapes = np.isinf(first_hits(raycasting_scene(surface), centroids[facet] + lift * normals[facet],
+    escapes = np.isinf(first_hits(mesh_scene(surface), centroids[facet] + lift * normals[facet],
                                   directions[ray]))
     seen = np.bincount(facet, weights=escapes, minlength=len(F)) > 0
     visible = o3d.geometry.TriangleMesh(surface)
@@ -259,7 +260,7 @@ def read_front_view(path: Path) -> tuple[Camera, dict[str, np.ndarray]]:
 def place_landmarks(surface, camera: Camera, clicks, params: MidlineParams) -> dict[str, np.ndarray]:
     """The nine labels in 3D on `surface` ((3,) float64 each, scan units): each click
     cast onto the surface, the midline labels then refined around their hits."""
-    scene = raycasting_scene(surface)
+    scene = mesh_scene(surface)
     pixels = np.array([clicks[k] for k in LABELS])
     t = first_hits(scene, np.tile(camera.centre, (len(LABELS), 1)), camera.directions(pixels))
     if not np.all(np.isfinite(t)):
@@ -305,12 +306,6 @@ def height_field(scene, centre: np.ndarray, params: MidlineParams):
     return xs, ys, FRONT_Z - t.reshape(gx.shape)
 
 
-def raycasting_scene(mesh) -> o3d.t.geometry.RaycastingScene:
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(np.asarray(mesh.vertices, np.float32), np.asarray(mesh.triangles, np.uint32))
-    return scene
-
-
 def first_hits(scene, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
     """(n, 3) ray origins and unit directions -> (n,) distance to the first hit (inf: none)."""
     rays = o3d.core.Tensor(np.hstack([origins, directions]), dtype=o3d.core.float32)
@@ -322,7 +317,7 @@ def render(scan: Scan, surface, camera: Camera, shade: bool) -> np.ndarray:
     """Ray-cast the textured scan -> (h, w, 3) float RGB in [0, 1] on white; `shade`
     multiplies a head-light Lambert term on the smooth normals of `surface` (the welded
     scan: same triangles in the same order)."""
-    scene = raycasting_scene(surface)
+    scene = mesh_scene(surface)
     w, h = camera.size
     ii, jj = np.meshgrid(np.arange(w), np.arange(h))
     directions = camera.directions(np.column_stack([ii.ravel(), jj.ravel()]).astype(float))
@@ -359,7 +354,7 @@ def landmark_sheet(scan: Scan, surface, points: dict[str, np.ndarray], height: f
              ((points["left_eye_outer"] + points["left_eye_inner"]) / 2, front, 0.18 * height, (400, 400)),
              ((points["mouth_right"] + points["mouth_left"]) / 2, front, 0.24 * height, (400, 400)),
              (profile_centre, np.array([-1.0, 0.0, 0.0]), 0.7 * height, (400, 400))]
-    scene = raycasting_scene(surface)
+    scene = mesh_scene(surface)
     panels = []
     for target, direction, span, size in views:
         camera = look_at(target, direction, span, size)
