@@ -1,6 +1,4 @@
 """Fine deformation (filters/cavity.py): moves, insertions and the modified cavity."""
-import hashlib
-
 import numpy as np
 import open3d as o3d
 import pytest
@@ -111,25 +109,14 @@ def _near_surface(mesh, n, seed, noise):
     return np.einsum("nk,nkd->nd", w, v[t[f]]) + rng.normal(0, noise, (n, 3))
 
 
-def _fingerprint(mesh):
-    """(hash of the triangles as a set, each rotated to start at its least vertex;
-    a fixed random weighting of the vertex coordinates)."""
-    v, t = np.asarray(mesh.vertices), np.asarray(mesh.triangles).astype(np.int64)
-    first = np.argmin(t, axis=1)[:, None]
-    t = np.take_along_axis(t, (first + np.arange(3)) % 3, axis=1)
-    t = t[np.lexsort(t.T[::-1])]
-    weights = np.random.default_rng(7).normal(size=v.shape)
-    return hashlib.sha1(t.tobytes()).hexdigest()[:16], float((v * weights).sum())
-
-
-# Computed with the earlier numpy-per-insertion implementation of the same algorithm:
-# (moved, inserted, face_splits, rejected_far, rejected_curvature, rejected_visibility,
-#  rejected_fixed), vertex count, triangle count, fingerprint.
+# Computed with the earlier implementation that inserted the points one by one in input
+# order: (moved, inserted, face_splits, rejected_far, rejected_curvature,
+# rejected_visibility, rejected_fixed), vertex count, triangle count.
 _REFERENCE = {
-    "dense_default": ((263, 662, 17, 0, 74, 1, 0), 2064, 4040, ("878493f803fd6716", 575.8761806921452)),
-    "dense_fine": ((995, 0, 0, 0, 0, 0, 5), 1402, 2716, ("c71feefed3872c9b", 277.6341447146332)),
-    "sphere_plain": ((106, 194, 0, 0, 0, 0, 0), 356, 708, ("216701f0ce190c80", -39.16799368625345)),
-    "sphere_modified": ((104, 182, 19, 0, 14, 0, 0), 344, 684, ("61d8f6c3e8613c13", 11.058177811140157)),
+    "dense_default": ((263, 662, 17, 0, 74, 1, 0), 2064, 4040),
+    "dense_fine": ((995, 0, 0, 0, 0, 0, 5), 1402, 2716),
+    "sphere_plain": ((106, 194, 0, 0, 0, 0, 0), 356, 708),
+    "sphere_modified": ((104, 182, 19, 0, 14, 0, 0), 344, 684),
 }
 
 
@@ -146,13 +133,16 @@ def _reference_case(name):
 
 
 @pytest.mark.parametrize("name", sorted(_REFERENCE))
-def test_result_matches_the_reference_implementation(name):
+def test_counts_stay_within_two_percent_of_the_one_by_one_insertion(name):
+    """The rounds of independent insertions change the order in which the points meet
+    each other, not what the algorithm does with each."""
     mesh, points, params, fixed = _reference_case(name)
     result, r = insert_points(mesh, points, params=params, fixed=fixed)
-    counts, n_vertices, n_triangles, (triangle_hash, vertex_sum) = _REFERENCE[name]
-    assert (r.moved, r.inserted, r.face_splits, r.rejected_far, r.rejected_curvature,
-            r.rejected_visibility, r.rejected_fixed) == counts
-    assert (len(result.vertices), len(result.triangles)) == (n_vertices, n_triangles)
-    got_hash, got_sum = _fingerprint(result)
-    assert got_hash == triangle_hash
-    assert got_sum == pytest.approx(vertex_sum, rel=1e-9, abs=1e-9)
+    counts, n_vertices, n_triangles = _REFERENCE[name]
+    slack = max(2, 0.02 * len(points))
+    got = (r.moved, r.inserted, r.face_splits, r.rejected_far, r.rejected_curvature,
+           r.rejected_visibility, r.rejected_fixed)
+    assert np.all(np.abs(np.subtract(got, counts)) <= slack), (got, counts)
+    assert abs(len(result.vertices) - n_vertices) <= slack
+    assert abs(len(result.triangles) - n_triangles) <= 2 * slack
+    assert r.quality_after.edge_manifold and r.quality_after.oriented

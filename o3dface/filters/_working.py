@@ -1,149 +1,158 @@
-"""A mutable triangle mesh for local topology updates (the cavity insertion's working copy).
+"""A mutable triangle mesh for batched local updates (the cavity insertion's working copy).
 
-Vertices are 3-tuples of floats and triangles 3-tuples of ids in Python lists, since each
-insertion reads and writes a handful of them (numpy indexing of single rows costs more
-than the arithmetic). A dictionary maps each directed edge (a, b) to the triangle that
-traverses it, which gives every triangle's edge-neighbours in O(1); each triangle keeps
-its diametral ball and radius-edge ratio. A removed triangle remembers one triangle of
-the fan that replaced it, so a point located on the input mesh can be found again after
-later insertions: a best-first walk over edge-neighbours from there finds the nearest
-live triangle, in time independent of the mesh's size and history.
-Each insertion touches only the cavity's triangles: nothing is rebuilt.
+Numpy arrays with spare capacity: vertices, triangles, each triangle's three
+edge-neighbours (`neighbours[f, k]` lies across the edge from corner k to corner k+1),
+its diametral ball and radius-edge ratio, and whether it is live. Every update takes a
+batch of independent local changes (cavities that share no triangle, vertex moves) and
+applies them with a few array operations, since a single change touches a handful of
+triangles and numpy's per-call cost would dominate it. A removed triangle remembers one
+triangle of the fan that replaced it, so a point located on the input mesh can be found
+again after later insertions: a descent over edge-neighbours from there finds the
+nearest live triangle in a few steps, whatever the mesh's size and history.
 """
 from __future__ import annotations
-
-import heapq
-import math
 
 import numpy as np
 
 from ..errors import MeshError
-from ._geometry import Vec, closest_on_triangle, triangle_ball
+from ._geometry import closest_points_on_triangles
 from .quality import circumcentres, radius_edge_ratios
 
-_KEY = 1 << 32
+NEXT = np.array([1, 2, 0])  # the corner after corner k
+
+
+def balls(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Diametral balls of the triangles with (m, 3) corners a, b, c: (m, 3) centres (in
+    the triangles' planes), (m,) radii and (m,) radius-edge ratios (inf when degenerate)."""
+    corners = np.stack([a, b, c], axis=1).reshape(-1, 3)
+    ids = np.arange(len(corners)).reshape(-1, 3)
+    centres, radii = circumcentres(corners, ids)
+    return centres, radii, radius_edge_ratios(corners, ids)
 
 
 class WorkingMesh:
-    """Edge-manifold, consistently oriented triangles with O(1) adjacency."""
+    """Edge-manifold, consistently oriented triangles with array adjacency."""
 
     def __init__(self, vertices: np.ndarray, triangles: np.ndarray):
-        keys = (triangles * _KEY + np.roll(triangles, -1, axis=1)).ravel()
-        if len(np.unique(keys)) != len(keys):
+        n = len(triangles)
+        keys = (triangles * (len(vertices) + 1) + triangles[:, NEXT]).ravel()
+        order = np.argsort(keys)
+        if np.any(keys[order][1:] == keys[order][:-1]):
             raise MeshError("mesh", "not edge-manifold or not consistently oriented")
-        self.vertices: list[Vec] = list(map(tuple, vertices.tolist()))
-        self.triangles: list[tuple[int, int, int]] = list(map(tuple, triangles.tolist()))
-        self.alive = [True] * len(triangles)
-        centres, radii = circumcentres(vertices, triangles)
-        self.centres: list[Vec] = list(map(tuple, centres.tolist()))
-        self.radii: list[float] = radii.tolist()
-        self.ratios: list[float] = radius_edge_ratios(vertices, triangles).tolist()
-        self.edge_to_triangle = dict(zip(keys.tolist(),
-                                         np.repeat(np.arange(len(triangles)), 3).tolist()))
-        self.successor: dict[int, int] = {}
+        reverse = (triangles[:, NEXT] * (len(vertices) + 1) + triangles).ravel()
+        at = np.minimum(np.searchsorted(keys[order], reverse), len(keys) - 1)
+        across = np.where(keys[order][at] == reverse, order[at] // 3, -1)
+        self.n_vertices, self.n_triangles = len(vertices), n
+        self.vertices = vertices.astype(np.float64)
+        self.triangles = triangles.astype(np.int64)
+        self.neighbours = across.reshape(n, 3)
+        self.alive = np.ones(n, bool)
+        self.successor = np.full(n, -1, np.int64)
+        corners = self.vertices[self.triangles]
+        self.centres, self.radii, self.ratios = balls(corners[:, 0], corners[:, 1], corners[:, 2])
 
-    def neighbour(self, a: int, b: int) -> int:
-        """The triangle across directed edge (a, b) (the one traversing (b, a)), or -1."""
-        return self.edge_to_triangle.get(b * _KEY + a, -1)
+    def live_triangles(self) -> np.ndarray:
+        """(m,) ids of the live triangles."""
+        return np.flatnonzero(self.alive[:self.n_triangles])
 
-    def opposite(self, triangle: int, a: int, b: int) -> int:
-        """The vertex of `triangle` that is neither a nor b."""
-        for v in self.triangles[triangle]:
-            if v != a and v != b:
-                return v
-        raise MeshError("mesh", f"triangle {triangle} is degenerate")
+    def corners(self, triangles: np.ndarray) -> np.ndarray:
+        """(..., 3, 3) corner positions of the triangle ids `triangles` (...)."""
+        return self.vertices[self.triangles[triangles]]
 
-    def corners(self, triangle: int) -> tuple[Vec, Vec, Vec]:
-        v, (i, j, k) = self.vertices, self.triangles[triangle]
-        return v[i], v[j], v[k]
-
-    def locate(self, point: Vec, triangle: int) -> tuple[int, Vec]:
-        """`triangle` and the closest point on it while it is live; once replaced, the
-        live triangle nearest `point` and the closest point on it, searched from a
-        triangle that replaced it over edge-neighbours, nearest lower bound first
-        (|point - centre| - radius of the diametral ball), until no unseen triangle can
-        be nearer."""
-        if self.alive[triangle]:
-            return triangle, closest_on_triangle(point, *self.corners(triangle))[0]
-        while not self.alive[triangle]:
-            triangle = self.successor[triangle]
-        return self._nearest_from(point, triangle)
-
-    def _nearest_from(self, point: Vec, triangle: int) -> tuple[int, Vec]:
-        """Best-first search over edge-neighbours from live `triangle` (see `locate`)."""
-        px, py, pz = point
-        centres, radii, edges = self.centres, self.radii, self.edge_to_triangle
-        vertices = self.vertices
-        heap, seen = [(0.0, triangle)], {triangle}
-        best, best_triangle, best_point = math.inf, -1, point
-        while heap:
-            bound, f = heapq.heappop(heap)
-            if bound >= best:
+    def locate(self, points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For (n, 3) points and their (n,) triangles on an earlier state of the mesh: each
+        triangle while it is live, else the live triangle nearest the point, reached from a
+        triangle that replaced it by steps to the nearest of the triangles within two
+        edge-neighbours (two, so that a step can pass a vertex all of whose triangles are
+        equally near) while that brings it nearer; and the (n, 3) closest points on them."""
+        found = triangles.copy()
+        moved = np.flatnonzero(~self.alive[found])
+        while True:
+            dead = ~self.alive[found]
+            if not dead.any():
                 break
-            i, j, k = self.triangles[f]
-            closest, d = closest_on_triangle(point, vertices[i], vertices[j], vertices[k])
-            if d < best:
-                best, best_triangle, best_point = d, f, closest
-            for g in (edges.get(j * _KEY + i, -1), edges.get(k * _KEY + j, -1),
-                      edges.get(i * _KEY + k, -1)):
-                if g >= 0 and g not in seen:
-                    seen.add(g)
-                    cx, cy, cz = centres[g]
-                    x, y, z = px - cx, py - cy, pz - cz
-                    gap = math.sqrt(x * x + y * y + z * z) - radii[g]
-                    if gap < best:
-                        heapq.heappush(heap, (gap, g))
-        return best_triangle, best_point
+            found[dead] = self.successor[found[dead]]
+        closest = self._closest(points, found)
+        while len(moved):
+            start = found[moved, None]
+            ring = self.neighbours[found[moved]]
+            ring = np.where(ring < 0, start, ring)
+            options = np.concatenate([start, ring, self.neighbours[ring].reshape(-1, 9)], axis=1)
+            options = np.where(options < 0, start, options)
+            near = self._closest(np.repeat(points[moved], 13, axis=0), options.ravel()).reshape(-1, 13, 3)
+            gap = near - points[moved, None]
+            gap2 = np.einsum("ijk,ijk->ij", gap, gap)
+            best = np.argmin(gap2, axis=1)
+            rows = np.arange(len(moved))
+            found[moved], closest[moved] = options[rows, best], near[rows, best]
+            moved = moved[gap2[rows, best] < gap2[:, 0]]
+        return found, closest
 
-    def move_vertex(self, vertex: int, position: Vec, triangle: int) -> None:
-        """Move `vertex` (a corner of live `triangle`) and update its triangles' balls."""
-        self.vertices[vertex] = position
-        for f in self._vertex_fan(vertex, triangle):
-            self.centres[f], self.radii[f], self.ratios[f] = triangle_ball(*self.corners(f))
+    def _closest(self, points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+        corners = self.corners(triangles)
+        return closest_points_on_triangles(points, corners[:, 0], corners[:, 1], corners[:, 2])
 
-    def _vertex_fan(self, vertex: int, triangle: int) -> list[int]:
-        """The live triangles around `vertex`, found by walking across its edges both ways
-        (the walk's order: `triangle`, then forwards, then backwards)."""
-        fan, seen = [triangle], {triangle}
-        for step in (1, 2):
-            f = triangle
-            while True:
-                tri = self.triangles[f]
-                other = tri[(tri.index(vertex) + step) % 3]
-                f = self.neighbour(vertex, other) if step == 1 else self.neighbour(other, vertex)
-                if f < 0 or f in seen:
-                    break
-                seen.add(f)
-                fan.append(f)
-        return fan
+    def vertex_fans(self, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The live triangles around each of the distinct vertex ids `vertices` (k,): pairs of
+        (index into `vertices`, triangle id)."""
+        live = self.live_triangles()
+        slot = np.full(self.n_vertices, -1, np.int64)
+        slot[vertices] = np.arange(len(vertices))
+        owner = slot[self.triangles[live]]
+        rows, corner = np.nonzero(owner >= 0)
+        return owner[rows, corner], live[rows]
 
-    def add_vertex(self, position: Vec) -> int:
-        self.vertices.append(position)
-        return len(self.vertices) - 1
+    def move_vertices(self, vertices: np.ndarray, positions: np.ndarray) -> None:
+        """Move the distinct vertex ids `vertices` (k,) to (k, 3) `positions` and update
+        their triangles' balls."""
+        self.vertices[vertices] = positions
+        _, fan = self.vertex_fans(vertices)
+        corners = self.corners(fan)
+        self.centres[fan], self.radii[fan], self.ratios[fan] = balls(
+            corners[:, 0], corners[:, 1], corners[:, 2])
 
-    def replace(self, cavity: list[int], loop: list[int], apex: int, balls: list) -> list[int]:
-        """Remove the `cavity` triangles and fan `apex` to the boundary `loop` (vertex ids
-        in the mesh's orientation); `balls` holds each fan triangle's `triangle_ball`.
-        Returns the new triangle ids."""
-        edges = self.edge_to_triangle
-        for f in cavity:
-            i, j, k = self.triangles[f]
-            del edges[i * _KEY + j], edges[j * _KEY + k], edges[k * _KEY + i]
-            self.alive[f] = False
-        first = len(self.triangles)
-        for a, b, (centre, radius, ratio) in zip(loop, loop[1:] + loop[:1], balls):
-            f = len(self.triangles)
-            self.triangles.append((a, b, apex))
-            self.alive.append(True)
-            self.centres.append(centre)
-            self.radii.append(radius)
-            self.ratios.append(ratio)
-            edges[a * _KEY + b] = edges[b * _KEY + apex] = edges[apex * _KEY + a] = f
-        for f in cavity:
-            self.successor[f] = first
-        return list(range(first, len(self.triangles)))
+    def add_vertices(self, positions: np.ndarray) -> np.ndarray:
+        """Append (k, 3) positions; returns their ids."""
+        first = self.n_vertices
+        self.n_vertices += len(positions)
+        self.vertices = _fit(self.vertices, self.n_vertices)
+        self.vertices[first:self.n_vertices] = positions
+        return np.arange(first, self.n_vertices)
+
+    def replace(self, removed: np.ndarray, removed_fan: np.ndarray, fans: np.ndarray,
+                outer: np.ndarray, ring_next: np.ndarray, fan_balls: tuple) -> None:
+        """Remove triangles and join each cavity's apex to its boundary, for cavities that
+        share no triangle. `fans` (m, 3): the new triangles (a, b, apex), each boundary edge
+        (a, b) in the mesh's orientation; `outer` (m,): the triangle across (a, b) or -1;
+        `ring_next` (m,): the row of the fan triangle on (b, apex) (the next edge of the same
+        boundary loop). `removed` (d,): the triangle ids removed, `removed_fan` (d,): the row
+        in `fans` of a triangle that replaced each. `fan_balls`: `balls` of the new triangles."""
+        first, m = self.n_triangles, len(fans)
+        self.n_triangles += m
+        for name in ("triangles", "neighbours", "centres", "alive", "successor", "radii", "ratios"):
+            setattr(self, name, _fit(getattr(self, name), self.n_triangles))
+        ids = np.arange(first, first + m)
+        ring_previous = np.empty(m, np.int64)
+        ring_previous[ring_next] = np.arange(m)
+        self.alive[removed] = False
+        self.successor[removed] = first + removed_fan
+        self.triangles[ids] = fans
+        self.neighbours[ids] = np.stack([outer, first + ring_next, first + ring_previous], axis=1)
+        self.alive[ids] = True
+        self.centres[ids], self.radii[ids], self.ratios[ids] = fan_balls
+        inside = outer >= 0
+        across = self.triangles[outer[inside]] == fans[inside, 1, None]
+        self.neighbours[outer[inside], np.argmax(across, axis=1)] = ids[inside]
 
     def result(self) -> tuple[np.ndarray, np.ndarray]:
         """(n, 3) vertices and (m, 3) live triangles, new arrays."""
-        live = [t for t, alive in zip(self.triangles, self.alive) if alive]
-        return np.array(self.vertices, dtype=np.float64), np.array(live, dtype=np.int64)
+        return self.vertices[:self.n_vertices].copy(), self.triangles[self.live_triangles()]
+
+
+def _fit(array: np.ndarray, size: int) -> np.ndarray:
+    """`array` itself if it holds `size` rows, else a copy with room for twice as many."""
+    if len(array) >= size:
+        return array
+    grown = np.zeros((2 * size,) + array.shape[1:], array.dtype)
+    grown[:len(array)] = array
+    return grown

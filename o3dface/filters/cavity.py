@@ -30,9 +30,7 @@ few for numpy's per-call cost to pay off.
 """
 from __future__ import annotations
 
-import math
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -41,10 +39,14 @@ import open3d as o3d
 
 from ..errors import InputError
 from ..raycasting import raycasting_scene
-from ._geometry import Vec, cross3, distance, dot, norm, segment_pierces, sub, triangle_ball
-from ._working import WorkingMesh
+from ._geometry import cross, segments_pierce
+from ._working import NEXT, WorkingMesh, balls
 from .quality import QualityReport, make_mesh, measure, mesh_arrays
 from .springs import SpringParams, move_locally, unique_edges
+
+
+_MIN_WINDOW = 64
+_WINDOW = 0.05
 
 
 @dataclass(frozen=True)
@@ -124,9 +126,7 @@ def insert_points(mesh: o3d.geometry.TriangleMesh, points: np.ndarray, *,
     counts = {"moved": int(move.sum()), "inserted": 0, "face_splits": 0,
               "rejected_curvature": 0, "rejected_visibility": 0,
               "rejected_fixed": int((near & ~move).sum()), "cavity_total": 0}
-    pinned_list = pinned.tolist()
-    for t, f in zip(map(tuple, points[candidates].tolist()), triangle_ids[candidates].tolist()):
-        _insert_one(work, t, f, radius, params, counts, pinned_list)
+    _insert_all(work, points[candidates], triangle_ids[candidates], radius, params, counts, pinned)
     after = work.result()
     new_mesh = make_mesh(*after)
     seconds = time.perf_counter() - start
@@ -177,115 +177,242 @@ def _closest_triangles(vertices, triangles, points) -> tuple[np.ndarray, np.ndar
     return ids, np.linalg.norm(closest["points"].numpy() - points, axis=1)
 
 
-def _insert_one(work: WorkingMesh, t: Vec, triangle: int, radius: float,
-                params: CavityParams, counts: dict, pinned: list[bool]) -> None:
-    """Algorithm 2 for one point t: merge, insert or reject, updating `counts`; vertices
-    `pinned` never move."""
-    f0, p = work.locate(t, triangle)
-    corners = work.triangles[f0]
-    gaps = [distance(work.vertices[v], t) for v in corners]
-    nearest = min(range(3), key=gaps.__getitem__)
-    if gaps[nearest] < radius:
-        k = corners[nearest]
-        if pinned[k]:
-            counts["rejected_fixed"] += 1
-            return
-        v = work.vertices[k]
-        work.move_vertex(k, (0.5 * (v[0] + t[0]), 0.5 * (v[1] + t[1]), 0.5 * (v[2] + t[2])), f0)
-        counts["moved"] += 1
-        return
-    cavity, loop, blocked = _grow_cavity(work, t, p, f0, params)
-    if blocked:
-        counts["rejected_visibility"] += 1
-        return
-    vertices = work.vertices
-    balls = [triangle_ball(vertices[a], vertices[b], t) for a, b in zip(loop, loop[1:] + loop[:1])]
-    old_ratio = max(work.ratios[f] for f in cavity)
-    if max(ball[2] for ball in balls) > max(params.max_radius_edge_ratio, old_ratio):
-        counts["rejected_curvature"] += 1
-        return
-    work.replace(cavity, loop, work.add_vertex(t), balls)
-    counts["inserted"] += 1
-    counts["face_splits"] += len(cavity) == 1
-    counts["cavity_total"] += len(cavity)
+def _insert_all(work: WorkingMesh, points: np.ndarray, triangles: np.ndarray, radius: float,
+                params: CavityParams, counts: dict, pinned: np.ndarray) -> None:
+    """Algorithm 2 for the (n, 3) points in rounds: each round takes a window of the first
+    pending points in a fixed shuffled order (so that a window spreads over the surface
+    whatever the input's order) as large as a fraction of the mesh's triangles; a point
+    resolves in its round unless a point before it in the window changes a triangle it
+    reads, the rest wait for the next round, in the same order."""
+    pending = np.random.default_rng(0).permutation(len(points))
+    while len(pending):
+        size = max(_MIN_WINDOW, int(_WINDOW * work.alive[:work.n_triangles].sum()))
+        window = pending[:size]
+        resolved, triangles[window] = _insert_batch(work, points[window], triangles[window],
+                                                    radius, params, counts, pinned)
+        pending = np.concatenate([window[~resolved], pending[size:]])
 
 
-def _grow_cavity(work: WorkingMesh, t: Vec, p: Vec, f0: int,
-                 params: CavityParams) -> tuple[list[int], list[int], bool]:
-    """The (modified) Delaunay cavity of p, grown from facet f0 over edge-neighbours.
+def _insert_batch(work: WorkingMesh, t: np.ndarray, triangles: np.ndarray, radius: float,
+                  params: CavityParams, counts: dict, pinned: np.ndarray):
+    """One round for the (w, 3) points t: merge each with the nearest corner of its facet
+    if within `radius`, else insert it or reject it, updating `counts`, for the points
+    whose outcome no earlier point of the round changes. Returns which points resolved
+    (w,) and the facets they were located on (w,)."""
+    f0, p = work.locate(t, triangles)
+    corners = work.corners(f0)
+    gaps = np.linalg.norm(corners - t[:, None], axis=2)
+    nearest = work.triangles[f0, np.argmin(gaps, axis=1)]
+    close = gaps.min(axis=1) < radius
+    merge = np.flatnonzero(close & ~pinned[nearest])
+    grow = np.flatnonzero(~close)
+    cavities = _Cavities(work, t[grow], p[grow], f0[grow], params)
+    fans = cavities.fans()
+    ratio_bound = np.maximum(params.max_radius_edge_ratio, cavities.max_ratio())
+    curved = ~cavities.blocked & (cavities.max_fan(fans[2]) > ratio_bound)
+    inserts = ~cavities.blocked & ~curved
+    merged, first = np.unique(nearest[merge], return_index=True)
+    fan_owner, fan = work.vertex_fans(merged)
+    writer = np.concatenate([merge[first][fan_owner], grow[cavities.rows[inserts[cavities.rows]]]])
+    written = np.concatenate([fan, cavities.facets[inserts[cavities.rows]]])
+    first_writer = np.full(work.n_triangles, len(t))
+    np.minimum.at(first_writer, written, writer)
+    reader = np.concatenate([np.arange(len(t)), writer, grow[cavities.rows], grow[cavities.rows_across]])
+    read = np.concatenate([f0, written, cavities.facets, cavities.across])
+    read_ok = read >= 0
+    stale = np.zeros(len(t), bool)
+    stale[reader[read_ok][first_writer[read[read_ok]] < reader[read_ok]]] = True
+    resolved = ~stale
+    counts["rejected_fixed"] += int(np.count_nonzero(resolved & close & pinned[nearest]))
+    counts["rejected_visibility"] += int(np.count_nonzero(resolved[grow] & cavities.blocked))
+    counts["rejected_curvature"] += int(np.count_nonzero(resolved[grow] & curved))
+    move = merge[resolved[merge]]
+    if len(move):
+        work.move_vertices(nearest[move], 0.5 * (work.vertices[nearest[move]] + t[move]))
+        counts["moved"] += len(move)
+    chosen = inserts & resolved[grow]
+    if chosen.any():
+        cavities.insert(chosen, fans)
+        counts["inserted"] += int(chosen.sum())
+        counts["face_splits"] += int(np.count_nonzero(cavities.size[chosen] == 1))
+        counts["cavity_total"] += int(cavities.size[chosen].sum())
+    return resolved, f0
+
+
+class _Cavities:
+    """The (modified) Delaunay cavities of the mapped points p, (g, 3) each, grown from
+    their facets f0 (g,) over edge-neighbours, all at once, one queue step a pass.
 
     A neighbour facet across boundary edge (a, b), with third vertex c, joins when its
     diametral ball holds p, when c is not yet in the cavity (the cavity stays a disk with
     every vertex on its boundary), and, modified, when c passes the visibility tests.
-    Returns the facets, the boundary loop in the mesh's orientation, and (modified)
-    whether a fan facet still folds against the normal at p or the fan winds more than
-    once around p."""
-    vertices, loop = work.vertices, list(work.triangles[f0])
-    cavity, in_cavity = [f0], set(loop)
-    a0, a1, a2 = (vertices[v] for v in loop)
-    normal = cross3(sub(a1, a0), sub(a2, a0))
-    length = max(norm(normal), 1e-300)
-    normal = (normal[0] / length, normal[1] / length, normal[2] / length)
-    flat = {v: _flatten(vertices[v], p, normal) for v in loop}
-    queue = deque(zip(loop, loop[1:] + loop[:1]))
-    while queue and len(cavity) < params.max_cavity:
-        a, b = queue.popleft()
-        g = work.neighbour(a, b)
-        if g < 0 or not work.alive[g]:
-            continue
-        c = work.opposite(g, a, b)
-        if c in in_cavity:
-            continue
-        centre, r = work.centres[g], work.radii[g]
-        x, y, z = p[0] - centre[0], p[1] - centre[1], p[2] - centre[2]
-        if x * x + y * y + z * z >= r * r:
-            continue
-        if params.modified:
-            flat[c] = _flatten(vertices[c], p, normal)
-            if not _visible(work, t, normal, flat, a, b, c, cavity, params.min_sine):
-                continue
-        loop.insert(loop.index(a) + 1, c)
-        cavity.append(g)
-        in_cavity.add(c)
-        queue.extend(((a, c), (c, b)))
-    blocked = params.modified and (
-        any(_folds(vertices[a], vertices[b], t, normal) for a, b in zip(loop, loop[1:] + loop[:1]))
-        or _winding([flat[v] for v in loop], normal) != 1)
-    return cavity, loop, blocked
+    The boundary loop is a linked list of slots per cavity: `loop` (g, L) vertex ids,
+    `after` (g, L) the next slot in the mesh's orientation, `edge_facet` / `edge_corner`
+    (g, L) the cavity facet and corner whose edge leaves the slot. `blocked` (g,):
+    (modified) a fan facet still folds against the normal at p or the fan winds more
+    than once around p. `rows` / `facets` / `across`: each cavity facet's cavity row, id
+    and edge-neighbours (three entries a facet)."""
+
+    def __init__(self, work: WorkingMesh, t: np.ndarray, p: np.ndarray, f0: np.ndarray,
+                 params: CavityParams):
+        g, most = len(t), params.max_cavity
+        self.work, self.t, self.params = work, t, params
+        corners = work.corners(f0)
+        normal = cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        self.normal = normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+        self.members = np.full((g, most), -1, np.int64)
+        self.members[:, 0] = f0
+        self.size = np.ones(g, np.int64)
+        slots = most + 2
+        self.loop = np.full((g, slots), -1, np.int64)
+        self.loop[:, :3] = work.triangles[f0]
+        self.after = np.zeros((g, slots), np.int64)
+        self.after[:, :3] = NEXT
+        self.edge_facet = np.zeros((g, slots), np.int64)
+        self.edge_facet[:, :3] = f0[:, None]
+        self.edge_corner = np.zeros((g, slots), np.int64)
+        self.edge_corner[:, :3] = np.arange(3)
+        self.flat = np.zeros((g, slots, 3))
+        self.flat[:, :3] = _flatten(corners, p[:, None], self.normal[:, None])
+        self.queue = np.zeros((g, 2 * most + 1), np.int64)
+        self.queue[:, :3] = np.arange(3)
+        self.head, self.tail = np.zeros(g, np.int64), np.full(g, 3)
+        self._grow(p)
+        self._finish()
+
+    def _grow(self, p: np.ndarray) -> None:
+        """Pop one queued boundary slot per cavity and pass until every queue is empty."""
+        work, params = self.work, self.params
+        while True:
+            act = np.flatnonzero((self.head < self.tail) & (self.size < params.max_cavity))
+            if not len(act):
+                return
+            slot = self.queue[act, self.head[act]]
+            self.head[act] += 1
+            f, k = self.edge_facet[act, slot], self.edge_corner[act, slot]
+            g = work.neighbours[f, k]
+            b = work.triangles[f, NEXT[k]]
+            ok = g >= 0
+            act, slot, g, b = act[ok], slot[ok], g[ok], b[ok]
+            j = np.argmax(work.triangles[g] == b[:, None], axis=1)
+            c = work.triangles[g, (j + 2) % 3]
+            gap = p[act] - work.centres[g]
+            ok = ~(self.loop[act] == c[:, None]).any(axis=1) & (
+                np.einsum("ij,ij->i", gap, gap) < work.radii[g] ** 2)
+            act, slot, g, j, c = act[ok], slot[ok], g[ok], j[ok], c[ok]
+            flat_c = _flatten(work.vertices[c], p[act], self.normal[act])
+            if params.modified:
+                ok = self._visible(act, slot, c, flat_c)
+                act, slot, g, j, c, flat_c = act[ok], slot[ok], g[ok], j[ok], c[ok], flat_c[ok]
+            self._join(act, slot, g, j, c, flat_c)
+
+    def _join(self, act, slot, g, j, c, flat_c) -> None:
+        """Facets g join across the edges leaving `slot`; their third vertices c (tangent
+        offsets `flat_c`) enter the loop after it; their two other edges are queued."""
+        new = self.size[act] + 2
+        self.loop[act, new], self.flat[act, new] = c, flat_c
+        self.after[act, new] = self.after[act, slot]
+        self.after[act, slot] = new
+        self.edge_facet[act, slot] = self.edge_facet[act, new] = g
+        self.edge_corner[act, slot], self.edge_corner[act, new] = (j + 1) % 3, (j + 2) % 3
+        self.members[act, self.size[act]] = g
+        self.size[act] += 1
+        self.queue[act, self.tail[act]] = slot
+        self.queue[act, self.tail[act] + 1] = new
+        self.tail[act] += 2
+
+    def _visible(self, act, slot, c, flat_c) -> np.ndarray:
+        """Modified-cavity tests for new boundary vertices c replacing the edges (a, b)
+        leaving `slot`: the new fan facets (a, c, t) and (c, b, t) do not fold (in the
+        tangent plane at p and in 3D against the normal) and the sight line t-c does not
+        pierce the cavity's facets."""
+        work, t, normal = self.work, self.t[act], self.normal[act]
+        then = self.after[act, slot]
+        va, vb = work.vertices[self.loop[act, slot]], work.vertices[self.loop[act, then]]
+        vc = work.vertices[c]
+        ok = ~_folds(va, vc, t, normal) & ~_folds(vc, vb, t, normal)
+        for du, dw in ((self.flat[act, slot], flat_c), (flat_c, self.flat[act, then])):
+            sine = np.einsum("ij,ij->i", cross(du, dw), normal)
+            ok &= sine > self.params.min_sine * np.sqrt(
+                np.einsum("ij,ij->i", du, du) * np.einsum("ij,ij->i", dw, dw))
+        ok_rows = np.flatnonzero(ok)
+        sizes = self.size[act[ok_rows]]
+        pair_row = np.repeat(ok_rows, sizes)
+        member = np.arange(len(pair_row)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+        corners = work.corners(self.members[act[pair_row], member])[:, None]
+        pierced = segments_pierce(t[pair_row], vc[pair_row], corners[..., 0, :],
+                                  corners[..., 1, :], corners[..., 2, :])[:, 0]
+        ok[pair_row[pierced]] = False
+        return ok
+
+    def _finish(self) -> None:
+        """The facets' rows and neighbours, and (modified) which fans still fold."""
+        self.rows, column = np.nonzero(self.members >= 0)
+        self.facets = self.members[self.rows, column]
+        self.across = self.work.neighbours[self.facets].ravel()
+        self.rows_across = np.repeat(self.rows, 3)
+        self.fan_rows, self.fan_slots = np.nonzero(self.loop >= 0)
+        if not self.params.modified:
+            self.blocked = np.zeros(len(self.t), bool)
+            return
+        rows, slots, work = self.fan_rows, self.fan_slots, self.work
+        a = work.vertices[self.loop[rows, slots]]
+        b = work.vertices[self.loop[rows, self.after[rows, slots]]]
+        folds = _folds(a, b, self.t[rows], self.normal[rows])
+        d, e = self.flat[rows, slots], self.flat[rows, self.after[rows, slots]]
+        angle = np.arctan2(np.einsum("ij,ij->i", cross(d, e), self.normal[rows]),
+                           np.einsum("ij,ij->i", d, e))
+        winding = np.rint(np.bincount(rows, angle, len(self.t)) / (2 * np.pi))
+        self.blocked = (np.bincount(rows, folds, len(self.t)) > 0) | (winding != 1)
+
+    def fans(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`balls` of every cavity's fan facets (a, b, t), one a loop slot (fan_rows, fan_slots)."""
+        rows, slots, vertices = self.fan_rows, self.fan_slots, self.work.vertices
+        return balls(vertices[self.loop[rows, slots]],
+                     vertices[self.loop[rows, self.after[rows, slots]]], self.t[rows])
+
+    def max_ratio(self) -> np.ndarray:
+        """(g,) the worst radius-edge ratio among each cavity's facets."""
+        return _row_max(self.work.ratios[self.facets], self.rows, len(self.t))
+
+    def max_fan(self, ratios: np.ndarray) -> np.ndarray:
+        """(g,) the worst of the fan facets' `ratios` (one a loop slot) of each cavity."""
+        return _row_max(ratios, self.fan_rows, len(self.t))
+
+    def insert(self, chosen: np.ndarray, fans: tuple) -> None:
+        """Replace the `chosen` (g,) cavities, which share no facet, by their points' fans
+        (`fans`: the balls from `fans()`)."""
+        work = self.work
+        apex = np.full(len(self.t), -1)
+        apex[chosen] = work.add_vertices(self.t[chosen])
+        keep = chosen[self.fan_rows]
+        rows, slots = self.fan_rows[keep], self.fan_slots[keep]
+        first_rows, first = np.unique(rows, return_index=True)
+        base = np.zeros(len(self.t), np.int64)
+        base[first_rows] = first
+        after = self.after[rows, slots]
+        triangles = np.stack([self.loop[rows, slots], self.loop[rows, after], apex[rows]], axis=1)
+        outer = work.neighbours[self.edge_facet[rows, slots], self.edge_corner[rows, slots]]
+        removed = chosen[self.rows]
+        facets, rows_removed = self.facets[removed], self.rows[removed]
+        first_corner = self.loop[rows_removed] == work.triangles[facets, 0, None]
+        work.replace(facets, base[rows_removed] + np.argmax(first_corner, axis=1), triangles, outer,
+                     base[rows] + after, tuple(x[keep] for x in fans))
 
 
-def _flatten(q: Vec, p: Vec, normal: Vec) -> Vec:
-    """q - p projected onto the tangent plane at p (unit `normal`)."""
-    dx, dy, dz = q[0] - p[0], q[1] - p[1], q[2] - p[2]
-    h = dx * normal[0] + dy * normal[1] + dz * normal[2]
-    return (dx - h * normal[0], dy - h * normal[1], dz - h * normal[2])
+def _row_max(values: np.ndarray, rows: np.ndarray, n: int) -> np.ndarray:
+    """(n,) the largest of `values` in each row (-inf for none)."""
+    out = np.full(n, -np.inf)
+    np.maximum.at(out, rows, values)
+    return out
 
 
-def _winding(flat: list[Vec], normal: Vec) -> int:
-    """How many times the loop winds around p, from its vertices' tangent-plane offsets
-    `flat` (see `_flatten`)."""
-    total = sum(math.atan2(dot(cross3(d, e), normal), dot(d, e))
-                for d, e in zip(flat, flat[1:] + flat[:1]))
-    return int(round(total / (2 * math.pi)))
+def _flatten(q: np.ndarray, p: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """q - p projected onto the tangent plane at p (unit `normal`), (..., 3) each."""
+    d = q - p
+    return d - np.sum(d * normal, axis=-1, keepdims=True) * normal
 
 
-def _folds(va: Vec, vb: Vec, t: Vec, normal: Vec) -> bool:
-    """The fan facet (a, b, t) faces against the normal at p."""
-    ex, ey, ez = vb[0] - va[0], vb[1] - va[1], vb[2] - va[2]
-    fx, fy, fz = t[0] - va[0], t[1] - va[1], t[2] - va[2]
-    return ((ey * fz - ez * fy) * normal[0] + (ez * fx - ex * fz) * normal[1]
-            + (ex * fy - ey * fx) * normal[2]) <= 0.0
-
-
-def _visible(work: WorkingMesh, t, normal, flat, a, b, c, cavity, min_sine) -> bool:
-    """Modified-cavity tests for a new boundary vertex c replacing edge (a, b): the new
-    fan facets (a, c, t) and (c, b, t) do not fold (in the tangent plane at p, whose
-    offsets `flat` holds, and in 3D against the normal) and the sight line t-c does not
-    pierce the cavity's facets."""
-    va, vb, vc = work.vertices[a], work.vertices[b], work.vertices[c]
-    if _folds(va, vc, t, normal) or _folds(vc, vb, t, normal):
-        return False
-    for du, dw in ((flat[a], flat[c]), (flat[c], flat[b])):
-        if dot(cross3(du, dw), normal) <= min_sine * norm(du) * norm(dw):
-            return False
-    return not segment_pierces(t, vc, [work.corners(f) for f in cavity])
+def _folds(a: np.ndarray, b: np.ndarray, t: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """(m,) the fan facets (a, b, t), (m, 3) each, face against the normal at p."""
+    return np.einsum("ij,ij->i", cross(b - a, t - a), normal) <= 0.0
