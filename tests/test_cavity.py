@@ -8,6 +8,7 @@ from o3dface.filters.cavity import CavityParams, insert_points
 from o3dface.filters.quality import mesh_arrays, triangle_normals
 from o3dface.filters.springs import SpringParams
 from o3dface.head import load_generic
+from o3dface.raycasting import float_tensor, raycasting_scene
 
 
 def _sphere(subdivisions=2):
@@ -92,6 +93,38 @@ def test_modified_cavity_avoids_the_fold_the_plain_cavity_makes_at_a_spike(frac,
     assert modified_report.mean_cavity_size < plain_report.mean_cavity_size
     assert _facets_against(plain, normal) >= 1
     assert _facets_against(modified, normal) == 0
+
+
+def _depth_of_new_facets(original, result):
+    """How far inside the closed `original` each facet of `result` around a new vertex has
+    its centroid (mesh units; negative outside)."""
+    v0, t0 = mesh_arrays(original)
+    v, t = mesh_arrays(result)
+    centroids = v[t[(t >= len(v0)).any(axis=1)]].mean(axis=1)
+    return -raycasting_scene(v0, t0).compute_signed_distance(float_tensor(centroids)).numpy()
+
+
+def test_modified_cavity_avoids_the_dent_the_plain_cavity_cuts_into_a_ridge():
+    """A unit box cut in squares of side s, each halved along a diagonal; t lies 0.02 s
+    above the top face, 0.4 s in from a ridge, midway along a ridge segment. The diametral
+    ball of a side facet with a leg on that segment (centre at its hypotenuse's midpoint,
+    radius s / sqrt(2)) holds t's mapping, so the plain cavity spans the ridge and joins t
+    to a side vertex s below it: the new facets cut a chamfer through the box. The
+    modified cavity sees that vertex edge-on from t and keeps the ridge."""
+    box = o3d.geometry.TriangleMesh.create_box().subdivide_midpoint(2)
+    s, height = 0.25, 0.02 * 0.25
+    middle = (np.arange(4) + 0.5) * s
+    near, far = np.full(4, 0.4 * s), np.full(4, 1 - 0.4 * s)
+    points = np.vstack([np.stack([x, y, np.full(4, 1 + height)], axis=1)
+                        for x, y in ((middle, near), (middle, far), (near, middle), (far, middle))])
+    params = dict(max_distance=5.0, max_radius_edge_ratio=1e9, move_radius=0.01)
+    plain, plain_report = insert_points(box, points, params=CavityParams(modified=False, **params))
+    modified, modified_report = insert_points(box, points, params=CavityParams(**params))
+    assert plain_report.inserted == modified_report.inserted == 16
+    plain_depth, modified_depth = _depth_of_new_facets(box, plain), _depth_of_new_facets(box, modified)
+    assert np.count_nonzero(plain_depth > 0.1 * s) >= 16
+    assert plain_depth.max() > 5 * height
+    assert modified_depth.max() <= 0
 
 
 def test_bad_points_raise_input_error():
