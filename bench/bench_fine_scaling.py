@@ -5,7 +5,7 @@ S2 points: uniform on the mesh's surface plus isotropic Gaussian noise of 0.1 me
 (seed 0); the labelled vertices are fixed, as `deform` runs it. Series:
 - `points`: the dense generic (1,402 vertices), n = 1e2 .. `O3DFACE_BENCH_FINE_MAX_POINTS`
   (default 1e5) in steps of sqrt(10), the pipeline's parameters (`DeformParams().cavity`:
-  r = 1 mean edge, tau = 2: nearly every point moves its nearest vertex);
+  r = 0.2 mean edge, tau = 2: most points are inserted, the rest move a vertex);
 - `inserts`: the same with the filter's defaults (`CavityParams()`: r = 0.25, tau = 0.5:
   most points are inserted one by one), n up to `O3DFACE_BENCH_FINE_MAX_INSERTS`
   (default 1e4);

@@ -19,14 +19,16 @@ Vertices named `fixed` (the labelled ones, already on S1) never move: a point th
 move one, or merge with one, is rejected (`rejected_fixed`).
 
 Order *(our reading)*: all moves first, as one batched spring solve against the input
-mesh, then the insertions one by one in input order, each a local update of a working
-copy; a point within r of a vertex inserted before it moves that vertex instead.
+mesh, then the insertions in rounds (`_insert_all`): each round takes a window of pending
+points in a fixed shuffled order and handles them all at once with array operations
+(locating, growing the cavities one queue step a pass, testing, joining), then applies
+the outcome of every point whose triangles no earlier point of the window changes; the
+others wait for the next round. A round thus equals inserting its resolved points one
+by one; a point within r of a vertex inserted before it moves that vertex instead.
 Each point's facet is found in one batched query on the mesh after the moves; when an
 earlier insertion has replaced that facet, the nearest live facet is searched from its
 replacement over edge-neighbours (`WorkingMesh.locate`), so an insertion costs the same
-whatever the mesh's size or how many points came before. The per-point work is plain
-float arithmetic on 3-tuples (`_geometry`): a cavity holds a handful of facets, too
-few for numpy's per-call cost to pay off.
+whatever the mesh's size or how many points came before.
 """
 from __future__ import annotations
 
