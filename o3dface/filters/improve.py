@@ -125,11 +125,8 @@ def collapse_needles(vertices, triangles, max_ratio: float, fixed: np.ndarray | 
     interior, at most one is `fixed` ((n,) bool; the edge then collapses onto it), and no
     neighbouring facet folds. Returns (vertices, triangles, count)."""
     ratio = radius_edge_ratios(vertices, triangles)
-    edges, edge_of, counts = edge_faces(triangles)
     fixed = np.zeros(len(vertices), bool) if fixed is None else fixed
-    border = np.zeros(len(vertices), bool)
-    border[edges[counts == 1].ravel()] = True
-    adjacency = _adjacency(edges, len(vertices))
+    adjacency, border = _adjacency(triangles, len(vertices))
     vertices, triangles = vertices.copy(), triangles.copy()
     touched = np.zeros(len(vertices), bool)
     alive = np.ones(len(triangles), bool)
@@ -164,11 +161,10 @@ def smooth_on_one_rings(vertices, triangles, step: float, fixed: np.ndarray | No
     """Move each interior vertex not `fixed` ((n,) bool) `step` of the way to its
     neighbours' centroid, mapped to the closest point on its own facets; moves that would
     flip a facet are undone."""
-    edges, _, counts = edge_faces(triangles)
     n = len(vertices)
-    border = np.zeros(n, bool) if fixed is None else fixed.copy()
-    border[edges[counts == 1].ravel()] = True
-    adjacency = _adjacency(edges, n)
+    adjacency, border = _adjacency(triangles, n)
+    if fixed is not None:
+        border |= fixed
     degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1)
     target = vertices + step * ((adjacency @ vertices) / degree[:, None] - vertices)
     owner = triangles.ravel()
@@ -190,9 +186,14 @@ def smooth_on_one_rings(vertices, triangles, step: float, fixed: np.ndarray | No
     return moved
 
 
-def _adjacency(edges, n) -> sp.csr_matrix:
-    return sp.coo_matrix((np.ones(2 * len(edges)), (edges.ravel(), edges[:, ::-1].ravel())),
-                         shape=(n, n)).tocsr()
+def _adjacency(triangles, n) -> tuple[sp.csr_matrix, np.ndarray]:
+    """(n, n) vertex adjacency (1 per edge) and (n,) bool: on a border edge (one facet)."""
+    directed = sp.csr_matrix((np.ones(triangles.size), (triangles.ravel(), np.roll(triangles, -1, axis=1).ravel())),
+                             shape=(n, n))
+    use = (directed + directed.T).tocoo()  # facets on each edge, both ways round
+    border = np.zeros(n, bool)
+    border[use.row[use.data == 1]] = True
+    return sp.csr_matrix((np.ones(use.nnz), (use.row, use.col)), shape=(n, n)), border
 
 
 def _rows_in(rows: np.ndarray, table: np.ndarray) -> np.ndarray:
