@@ -172,10 +172,12 @@ def smooth_on_one_rings(vertices, triangles, step: float, fixed: np.ndarray | No
     corners = vertices[triangles[facet]]
     closest = closest_points_on_triangles(target[owner], corners[:, 0], corners[:, 1], corners[:, 2])
     distance = np.linalg.norm(closest - target[owner], axis=1)
-    order = np.lexsort((distance, owner))
-    first = order[np.r_[True, owner[order][1:] != owner[order][:-1]]]
+    least = np.full(n, np.inf)
+    np.minimum.at(least, owner, distance)
+    nearest = np.flatnonzero(distance == least[owner])
+    vertex, first = np.unique(owner[nearest], return_index=True)  # the first facet at the least distance
     moved = vertices.copy()
-    moved[owner[first]] = closest[first]
+    moved[vertex] = closest[nearest[first]]
     moved[border] = vertices[border]
     before = triangle_normals(vertices, triangles)
     after = triangle_normals(moved, triangles)
