@@ -22,23 +22,47 @@ def closest_points_on_triangles(point: np.ndarray, a: np.ndarray, b: np.ndarray,
     """(m, 3) closest point to `point` ((3,) or (m, 3)) on each triangle (a, b, c), each
     (m, 3): the projection onto the plane when it falls inside, else the closest point of
     the edges."""
-    normal = cross(b - a, c - a)
-    n2 = np.maximum(np.einsum("ij,ij->i", normal, normal), _TINY)
-    projected = point - (np.einsum("ij,ij->i", point - a, normal) / n2)[:, None] * normal
-    inside = np.ones(len(a), bool)
-    for p, q in ((a, b), (b, c), (c, a)):
-        inside &= np.einsum("ij,ij->i", cross(q - p, projected - p), normal) >= 0
-    best = projected.copy()
-    best_d = np.where(inside, np.linalg.norm(point - projected, axis=1), np.inf)
-    for p, q in ((a, b), (b, c), (c, a)):
-        edge = q - p
-        s = np.clip(np.einsum("ij,ij->i", point - p, edge)
-                    / np.maximum(np.einsum("ij,ij->i", edge, edge), _TINY), 0.0, 1.0)
-        on_edge = p + s[:, None] * edge
-        d = np.linalg.norm(point - on_edge, axis=1)
-        closer = (d < best_d) & ~inside
-        best[closer], best_d[closer] = on_edge[closer], d[closer]
-    return best
+    alpha, beta, _ = _closest_coordinates(point, a, b, c)
+    return a + alpha[:, None] * (b - a) + beta[:, None] * (c - a)
+
+
+def squared_distances_to_triangles(point: np.ndarray, a: np.ndarray, b: np.ndarray,
+                                   c: np.ndarray) -> np.ndarray:
+    """(m,) squared distance from `point` ((3,) or (m, 3)) to each triangle (a, b, c)."""
+    return _closest_coordinates(point, a, b, c)[2]
+
+
+def _closest_coordinates(point, a, b, c) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The closest point a + alpha (b - a) + beta (c - a) on each triangle and its squared
+    distance, (m,) each, from six dot products a triangle: the barycentric projection
+    when it falls inside, else the nearest of the three edges' clamped projections."""
+    u, v, w = b - a, c - a, point - a
+    uu, uv, vv = _dots(u, u), _dots(u, v), _dots(v, v)
+    wu, wv, ww = _dots(w, u), _dots(w, v), _dots(w, w)
+    denominator = uu * vv - uv * uv
+    scale = 1.0 / np.maximum(denominator, _TINY)
+    alpha, beta = (vv * wu - uv * wv) * scale, (uu * wv - uv * wu) * scale
+    flat = denominator <= 1e-12 * uu * vv                  # degenerate: its edges only
+    inside = (alpha >= 0) & (beta >= 0) & (alpha + beta <= 1) & ~flat
+    plane = np.maximum(ww - alpha * wu - beta * wv, 0.0)
+    ee, we = uu - 2 * uv + vv, wv - wu - uv + uu           # edge b-c: e = v - u, w - u
+    s_ab = np.clip(wu / np.maximum(uu, _TINY), 0.0, 1.0)
+    s_ac = np.clip(wv / np.maximum(vv, _TINY), 0.0, 1.0)
+    s_bc = np.clip(we / np.maximum(ee, _TINY), 0.0, 1.0)
+    d_ab = ww - s_ab * (2 * wu - s_ab * uu)
+    d_ac = ww - s_ac * (2 * wv - s_ac * vv)
+    d_bc = ww - 2 * wu + uu - s_bc * (2 * we - s_bc * ee)
+    edge_alpha = np.where(d_ab <= d_ac, s_ab, 0.0)
+    edge_beta = np.where(d_ab <= d_ac, 0.0, s_ac)
+    edge = np.minimum(d_ab, d_ac)
+    on_bc = d_bc < edge
+    edge_alpha, edge_beta = np.where(on_bc, 1 - s_bc, edge_alpha), np.where(on_bc, s_bc, edge_beta)
+    distance = np.where(inside, plane, np.maximum(np.minimum(edge, d_bc), 0.0))
+    return np.where(inside, alpha, edge_alpha), np.where(inside, beta, edge_beta), distance
+
+
+def _dots(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return np.einsum("ij,ij->i", x, y)
 
 
 def segments_pierce(start: np.ndarray, end: np.ndarray, a: np.ndarray, b: np.ndarray,

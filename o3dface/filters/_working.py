@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import MeshError
-from ._geometry import closest_points_on_triangles
+from ._geometry import closest_points_on_triangles, squared_distances_to_triangles
 from .quality import circumcentres, radius_edge_ratios
 
 NEXT = np.array([1, 2, 0])  # the corner after corner k
@@ -72,25 +72,26 @@ class WorkingMesh:
             if not dead.any():
                 break
             found[dead] = self.successor[found[dead]]
-        closest = self._closest(points, found)
+        gap2 = self._distances(points[moved], found[moved])
         while len(moved):
             start = found[moved, None]
             ring = self.neighbours[found[moved]]
-            ring = np.where(ring < 0, start, ring)
-            options = np.concatenate([start, ring, self.neighbours[ring].reshape(-1, 9)], axis=1)
-            options = np.where(options < 0, start, options)
-            near = self._closest(np.repeat(points[moved], 13, axis=0), options.ravel()).reshape(-1, 13, 3)
-            gap = near - points[moved, None]
-            gap2 = np.einsum("ijk,ijk->ij", gap, gap)
-            best = np.argmin(gap2, axis=1)
-            rows = np.arange(len(moved))
-            found[moved], closest[moved] = options[rows, best], near[rows, best]
-            moved = moved[gap2[rows, best] < gap2[:, 0]]
-        return found, closest
+            options = np.concatenate([ring, self.neighbours[ring].reshape(-1, 9)], axis=1)
+            valid = (options >= 0) & (options != start)
+            row, column = np.nonzero(valid)
+            near2 = np.full(options.shape, np.inf)
+            near2[row, column] = self._distances(points[moved[row]], options[row, column])
+            best = np.argmin(near2, axis=1)
+            best2 = near2[np.arange(len(moved)), best]
+            closer = best2 < gap2
+            found[moved[closer]] = options[closer, best[closer]]
+            moved, gap2 = moved[closer], best2[closer]
+        corners = self.corners(found)
+        return found, closest_points_on_triangles(points, corners[:, 0], corners[:, 1], corners[:, 2])
 
-    def _closest(self, points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    def _distances(self, points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
         corners = self.corners(triangles)
-        return closest_points_on_triangles(points, corners[:, 0], corners[:, 1], corners[:, 2])
+        return squared_distances_to_triangles(points, corners[:, 0], corners[:, 1], corners[:, 2])
 
     def vertex_fans(self, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The live triangles around each of the distinct vertex ids `vertices` (k,): pairs of

@@ -1,0 +1,222 @@
+"""The (modified) Delaunay cavities of a batch of points on a `WorkingMesh` (Section 3.4
+of the paper, the modified Delaunay cavity), grown all at once.
+
+A cavity starts as the facet f0 holding the mapped point p and grows over edge-neighbours:
+a neighbour facet across boundary edge (a, b), with third vertex c, joins when its
+diametral ball holds p, when c is not yet in the cavity (the cavity stays a disk with
+every vertex on its boundary), and, modified, when c passes the visibility tests. The
+growth is breadth-first and level by level: each pass tries every queued boundary edge
+of every cavity at once, so a round of insertions costs as many passes as its deepest
+cavity has levels. Edges of one cavity tried in the same pass are independent (each
+changes only its own edge), except that two of them may bring the same c (the first in
+queue order joins) and that a sight line is also tested against the facets tried before
+it in the pass.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ._geometry import cross, segments_pierce
+from ._working import NEXT, WorkingMesh, balls
+
+
+class Cavities:
+    """The cavities of the points t, (g, 3), mapped to p (g, 3) on their facets f0 (g,).
+
+    The boundary loop is a linked list of slots per cavity: `loop` (g, L) vertex ids,
+    `after` (g, L) the next slot in the mesh's orientation, `edge_facet` / `edge_corner`
+    (g, L) the cavity facet and corner whose edge leaves the slot, `flat` (g, L, 3) the
+    vertex's offset from p in the tangent plane. `blocked` (g,): (modified) a fan facet
+    still folds against the normal at p or the fan winds more than once around p.
+    `rows` / `facets` / `across`: each cavity facet's cavity row, id and edge-neighbours
+    (three entries a facet)."""
+
+    def __init__(self, work: WorkingMesh, t: np.ndarray, p: np.ndarray, f0: np.ndarray, params):
+        g, most = len(t), params.max_cavity
+        self.work, self.t, self.params = work, t, params
+        corners = work.corners(f0)
+        normal = cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        self.normal = normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+        self.members = np.full((g, 2 * most + 2), -1, np.int64)  # room for a pass's tries
+        self.members[:, 0] = f0
+        self.size = np.ones(g, np.int64)
+        slots = most + 2
+        self.loop = np.full((g, slots), -1, np.int64)
+        self.loop[:, :3] = work.triangles[f0]
+        self.after = np.zeros((g, slots), np.int64)
+        self.after[:, :3] = NEXT
+        self.edge_facet = np.zeros((g, slots), np.int64)
+        self.edge_facet[:, :3] = f0[:, None]
+        self.edge_corner = np.zeros((g, slots), np.int64)
+        self.edge_corner[:, :3] = np.arange(3)
+        self.flat = np.zeros((g, slots, 3))
+        self.flat[:, :3] = _flatten(corners, p[:, None], self.normal[:, None])
+        self.queue = np.zeros((g, 2 * most + 1), np.int64)
+        self.queue[:, :3] = np.arange(3)
+        self.head, self.tail = np.zeros(g, np.int64), np.full(g, 3)
+        self._grow(p)
+        self._finish()
+
+    def _grow(self, p: np.ndarray) -> None:
+        """Try every queued boundary slot of every cavity, a level a pass, until no cavity
+        has one left or room for another facet."""
+        work, params, most = self.work, self.params, self.params.max_cavity
+        while True:
+            live = np.flatnonzero((self.head < self.tail) & (self.size < most))
+            if not len(live):
+                return
+            counts = (self.tail - self.head)[live]
+            act = np.repeat(live, counts)
+            slot = self.queue[act, self.head[act] + _ranks(counts)]
+            self.head[live] = self.tail[live]
+            f, k = self.edge_facet[act, slot], self.edge_corner[act, slot]
+            g = work.neighbours[f, k]
+            ok = g >= 0
+            act, slot, g, f, k = act[ok], slot[ok], g[ok], f[ok], k[ok]
+            b = work.triangles[f, NEXT[k]]
+            j = np.argmax(work.triangles[g] == b[:, None], axis=1)
+            c = work.triangles[g, (j + 2) % 3]
+            gap = p[act] - work.centres[g]
+            ok = ~(self.loop[act] == c[:, None]).any(axis=1) & (
+                np.einsum("ij,ij->i", gap, gap) < work.radii[g] ** 2)
+            act, slot, g, j, c = act[ok], slot[ok], g[ok], j[ok], c[ok]
+            flat_c = _flatten(work.vertices[c], p[act], self.normal[act])
+            if params.modified:
+                ok = self._visible(act, slot, g, c, flat_c)
+                act, slot, g, j, c, flat_c = act[ok], slot[ok], g[ok], j[ok], c[ok], flat_c[ok]
+            keys = act * work.n_vertices + c
+            order = np.argsort(keys, kind="stable")
+            first = np.ones(len(act), bool)
+            first[order[1:][keys[order][1:] == keys[order][:-1]]] = False
+            act, slot, g, j, c, flat_c = act[first], slot[first], g[first], j[first], c[first], flat_c[first]
+            rank = _ranks_in_runs(act)
+            ok = rank < most - self.size[act]
+            self._join(act[ok], slot[ok], g[ok], j[ok], c[ok], flat_c[ok], rank[ok])
+
+    def _join(self, act, slot, g, j, c, flat_c, rank) -> None:
+        """Facets g join across the edges leaving `slot` (distinct slots; `rank` numbers a
+        cavity's joins of the pass); their third vertices c (tangent offsets `flat_c`)
+        enter the loop after it; their two other edges are queued."""
+        base = self.size[act] + rank
+        new = base + 2
+        self.loop[act, new], self.flat[act, new] = c, flat_c
+        self.after[act, new] = self.after[act, slot]
+        self.after[act, slot] = new
+        self.edge_facet[act, slot] = self.edge_facet[act, new] = g
+        self.edge_corner[act, slot], self.edge_corner[act, new] = (j + 1) % 3, (j + 2) % 3
+        self.members[act, base] = g
+        at = self.tail[act] + 2 * rank
+        self.queue[act, at], self.queue[act, at + 1] = slot, new
+        joined = np.bincount(act, minlength=len(self.t))
+        self.size += joined
+        self.tail += 2 * joined
+
+    def _visible(self, act, slot, g, c, flat_c) -> np.ndarray:
+        """Modified-cavity tests for new boundary vertices c replacing the edges (a, b)
+        leaving `slot`: the new fan facets (a, c, t) and (c, b, t) do not fold (in the
+        tangent plane at p and in 3D against the normal) and the sight line t-c does not
+        pierce the cavity's facets nor the facets g tried before it in the pass."""
+        work, t, normal = self.work, self.t[act], self.normal[act]
+        then = self.after[act, slot]
+        va, vb = work.vertices[self.loop[act, slot]], work.vertices[self.loop[act, then]]
+        vc = work.vertices[c]
+        ok = ~_folds(va, vc, t, normal) & ~_folds(vc, vb, t, normal)
+        for du, dw in ((self.flat[act, slot], flat_c), (flat_c, self.flat[act, then])):
+            sine = np.einsum("ij,ij->i", cross(du, dw), normal)
+            ok &= sine > self.params.min_sine * np.sqrt(
+                np.einsum("ij,ij->i", du, du) * np.einsum("ij,ij->i", dw, dw))
+        tried = np.flatnonzero(ok)
+        rows = act[tried]
+        column = self.size[rows] + _ranks_in_runs(rows)
+        self.members[rows, column] = g[tried]
+        pair_row = np.repeat(tried, column)
+        member = np.arange(len(pair_row)) - np.repeat(np.cumsum(column) - column, column)
+        corners = work.corners(self.members[act[pair_row], member])[:, None]
+        self.members[rows, column] = -1
+        pierced = segments_pierce(t[pair_row], vc[pair_row], corners[..., 0, :],
+                                  corners[..., 1, :], corners[..., 2, :])[:, 0]
+        ok[pair_row[pierced]] = False
+        return ok
+
+    def _finish(self) -> None:
+        """The facets' rows and neighbours, and (modified) which fans still fold."""
+        self.rows, column = np.nonzero(self.members >= 0)
+        self.facets = self.members[self.rows, column]
+        self.across = self.work.neighbours[self.facets].ravel()
+        self.rows_across = np.repeat(self.rows, 3)
+        self.fan_rows, self.fan_slots = np.nonzero(self.loop >= 0)
+        if not self.params.modified:
+            self.blocked = np.zeros(len(self.t), bool)
+            return
+        rows, slots, work = self.fan_rows, self.fan_slots, self.work
+        a = work.vertices[self.loop[rows, slots]]
+        b = work.vertices[self.loop[rows, self.after[rows, slots]]]
+        folds = _folds(a, b, self.t[rows], self.normal[rows])
+        d, e = self.flat[rows, slots], self.flat[rows, self.after[rows, slots]]
+        angle = np.arctan2(np.einsum("ij,ij->i", cross(d, e), self.normal[rows]),
+                           np.einsum("ij,ij->i", d, e))
+        winding = np.rint(np.bincount(rows, angle, len(self.t)) / (2 * np.pi))
+        self.blocked = (np.bincount(rows, folds, len(self.t)) > 0) | (winding != 1)
+
+    def fans(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`balls` of every cavity's fan facets (a, b, t), one a loop slot (fan_rows, fan_slots)."""
+        rows, slots, vertices = self.fan_rows, self.fan_slots, self.work.vertices
+        return balls(vertices[self.loop[rows, slots]],
+                     vertices[self.loop[rows, self.after[rows, slots]]], self.t[rows])
+
+    def max_ratio(self) -> np.ndarray:
+        """(g,) the worst radius-edge ratio among each cavity's facets."""
+        return _row_max(self.work.ratios[self.facets], self.rows, len(self.t))
+
+    def max_fan(self, ratios: np.ndarray) -> np.ndarray:
+        """(g,) the worst of the fan facets' `ratios` (one a loop slot) of each cavity."""
+        return _row_max(ratios, self.fan_rows, len(self.t))
+
+    def insert(self, chosen: np.ndarray, fans: tuple) -> None:
+        """Replace the `chosen` (g,) cavities, which share no facet, by their points' fans
+        (`fans`: the balls from `fans()`)."""
+        work = self.work
+        apex = np.full(len(self.t), -1)
+        apex[chosen] = work.add_vertices(self.t[chosen])
+        keep = chosen[self.fan_rows]
+        rows, slots = self.fan_rows[keep], self.fan_slots[keep]
+        first_rows, first = np.unique(rows, return_index=True)
+        base = np.zeros(len(self.t), np.int64)
+        base[first_rows] = first
+        after = self.after[rows, slots]
+        triangles = np.stack([self.loop[rows, slots], self.loop[rows, after], apex[rows]], axis=1)
+        outer = work.neighbours[self.edge_facet[rows, slots], self.edge_corner[rows, slots]]
+        removed = chosen[self.rows]
+        facets, rows_removed = self.facets[removed], self.rows[removed]
+        first_corner = self.loop[rows_removed] == work.triangles[facets, 0, None]
+        work.replace(facets, base[rows_removed] + np.argmax(first_corner, axis=1), triangles, outer,
+                     base[rows] + after, tuple(x[keep] for x in fans))
+
+
+def _ranks(counts: np.ndarray) -> np.ndarray:
+    """0, 1, .., counts[0] - 1, 0, 1, .., counts[1] - 1, ...: positions within runs."""
+    return np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+
+
+def _ranks_in_runs(rows: np.ndarray) -> np.ndarray:
+    """(m,) each entry's position among the equal entries before it in sorted `rows`."""
+    start = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+    return _ranks(np.diff(np.r_[start, len(rows)]))
+
+
+def _row_max(values: np.ndarray, rows: np.ndarray, n: int) -> np.ndarray:
+    """(n,) the largest of `values` in each row (-inf for none)."""
+    out = np.full(n, -np.inf)
+    np.maximum.at(out, rows, values)
+    return out
+
+
+def _flatten(q: np.ndarray, p: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """q - p projected onto the tangent plane at p (unit `normal`), (..., 3) each."""
+    d = q - p
+    return d - np.sum(d * normal, axis=-1, keepdims=True) * normal
+
+
+def _folds(a: np.ndarray, b: np.ndarray, t: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """(m,) the fan facets (a, b, t), (m, 3) each, face against the normal at p."""
+    return np.einsum("ij,ij->i", cross(b - a, t - a), normal) <= 0.0
