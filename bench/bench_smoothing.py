@@ -15,7 +15,9 @@ angle, self-intersecting facet pairs (`self_x`). `vertex_rms` / `surface_rms`: t
 result's vertices / 1e5 uniform surface samples against the noise-free mesh, `offset`:
 the vertices' mean signed offset along its normals (negative: shrinkage), all in mean
 edges; `area` and the enclosed `volume` (closed meshes) relative to the noise-free mesh.
-`time_vs_meshlab`: seconds over `meshlab_cot`'s at the same sweeps.
+`seconds`: the least of `O3DFACE_BENCH_SMOOTH_REPEATS` (default 3) runs, so that load
+from other processes on the machine weighs little; `time_vs_meshlab`: seconds over
+`meshlab_cot`'s at the same sweeps.
 """
 from __future__ import annotations
 
@@ -32,6 +34,7 @@ from o3dface.filters.quality import edge_faces, make_mesh, measure, mesh_arrays,
 from o3dface.head import load_generic
 
 SWEEPS = [int(s) for s in os.environ.get("O3DFACE_BENCH_SMOOTH_SWEEPS", "3,12").split(",")]
+REPEATS = int(os.environ.get("O3DFACE_BENCH_SMOOTH_REPEATS", "3"))
 NOISE_EDGES = 0.2
 TITLE = f"Smoothing vs pymeshlab Laplacian: noise {NOISE_EDGES} mean edge, sweeps {SWEEPS}"
 
@@ -81,9 +84,12 @@ METHODS = {"ours_smooth": _ours_smooth, "ours_improve": _ours_improve,
 
 
 def _timed(function, vertices, triangles, sweeps):
-    start = time.perf_counter()
-    mesh = function(vertices.copy(), triangles.copy(), sweeps)
-    return time.perf_counter() - start, mesh
+    seconds = float("inf")
+    for _ in range(REPEATS):
+        start = time.perf_counter()
+        mesh = function(vertices.copy(), triangles.copy(), sweeps)
+        seconds = min(seconds, time.perf_counter() - start)
+    return seconds, mesh
 
 
 def _row(name, method, sweeps, seconds, mesh, clean, edge) -> dict:
