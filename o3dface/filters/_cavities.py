@@ -200,8 +200,10 @@ def _ranks(counts: np.ndarray) -> np.ndarray:
 
 def _ranks_in_runs(rows: np.ndarray) -> np.ndarray:
     """(m,) each entry's position among the equal entries before it in sorted `rows`."""
-    start = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
-    return _ranks(np.diff(np.r_[start, len(rows)]))
+    index = np.arange(len(rows))
+    first = np.ones(len(rows), bool)
+    first[1:] = rows[1:] != rows[:-1]
+    return index - np.maximum.accumulate(np.where(first, index, 0))
 
 
 def _row_max(values: np.ndarray, rows: np.ndarray, n: int) -> np.ndarray:

@@ -27,7 +27,11 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..errors import InputError
+from ._geometry import cross
 from .quality import QualityReport, make_mesh, measure, mesh_arrays, triangle_normals
+
+
+_POLAR_ITERATIONS = 30
 
 
 @dataclass(frozen=True)
@@ -215,10 +219,41 @@ def _rotations(rest, x, edges, uniform, params) -> np.ndarray:
     scatter = sp.coo_matrix((np.ones(len(i)), (i, np.arange(len(i)))), shape=(n, len(i))).tocsr()
     cov = (scatter @ outer).reshape(n, 3, 3)
     cov += params.bending_weight * np.einsum("na,nb->nab", uniform @ rest, uniform @ x)
-    u, _, vt = np.linalg.svd(cov)
-    flip = np.sign(np.linalg.det(np.einsum("nab,nbc->nac", u, vt)))
-    u[:, :, 2] *= flip[:, None]
-    return np.einsum("nab,nbc->nca", u, vt)
+    return closest_rotations(cov)
+
+
+def closest_rotations(cov: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) the rotations R maximising trace(R cov) for (n, 3, 3) `cov` (Kabsch:
+    R = V U^T for cov = U S V^T). R is the orthogonal polar factor of cov^T, found by
+    scaled Newton iterations X <- (g X + (g X)^-T) / 2 (Higham), several times faster
+    than a batched SVD; rows that are near singular, reflect (det <= 0) or do not
+    converge take the SVD."""
+    x = np.swapaxes(cov, 1, 2).copy()
+    size = np.linalg.norm(x.reshape(-1, 9), axis=1)
+    use_svd = _determinants(x) <= 1e-9 * size ** 3
+    x[use_svd] = np.eye(3)
+    for _ in range(_POLAR_ITERATIONS):
+        cofactor = np.stack([cross(x[:, 1], x[:, 2]), cross(x[:, 2], x[:, 0]),
+                             cross(x[:, 0], x[:, 1])], axis=1)
+        det = np.einsum("ni,ni->n", x[:, 0], cofactor[:, 0])
+        norm = np.linalg.norm(x.reshape(-1, 9), axis=1)
+        gain = np.sqrt(np.linalg.norm(cofactor.reshape(-1, 9), axis=1) / np.abs(det) / norm)
+        step = 0.5 * (gain[:, None, None] * x + cofactor / (gain * det)[:, None, None])
+        change = np.abs(step - x).max(axis=(1, 2))
+        x = step
+        if change.max() < 1e-13:
+            break
+    use_svd |= change >= 1e-13
+    if use_svd.any():
+        u, _, vt = np.linalg.svd(cov[use_svd])
+        flip = np.sign(np.linalg.det(np.einsum("nab,nbc->nac", u, vt)))
+        u[:, :, 2] *= flip[:, None]
+        x[use_svd] = np.einsum("nab,nbc->nca", u, vt)
+    return x
+
+
+def _determinants(x: np.ndarray) -> np.ndarray:
+    return np.einsum("ni,ni->n", x[:, 0], cross(x[:, 1], x[:, 2]))
 
 
 def _right_hand_side(rest, edges, rotations, n) -> np.ndarray:
