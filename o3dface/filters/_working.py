@@ -31,7 +31,8 @@ def balls(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 class WorkingMesh:
-    """Edge-manifold, consistently oriented triangles with array adjacency."""
+    """Edge- and vertex-manifold, consistently oriented triangles with array adjacency;
+    `vertex_triangle` (n,) names one live triangle of each vertex, `n_live` counts them."""
 
     def __init__(self, vertices: np.ndarray, triangles: np.ndarray):
         n = len(triangles)
@@ -47,6 +48,9 @@ class WorkingMesh:
         self.triangles = triangles.astype(np.int64)
         self.neighbours = across.reshape(n, 3)
         self.alive = np.ones(n, bool)
+        self.n_live = n
+        self.vertex_triangle = np.full(len(vertices), -1, np.int64)
+        self.vertex_triangle[self.triangles.ravel()] = np.repeat(np.arange(n), 3)
         self.successor = np.full(n, -1, np.int64)
         corners = self.vertices[self.triangles]
         self.centres, self.radii, self.ratios = balls(corners[:, 0], corners[:, 1], corners[:, 2])
@@ -95,13 +99,25 @@ class WorkingMesh:
 
     def vertex_fans(self, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The live triangles around each of the distinct vertex ids `vertices` (k,): pairs of
-        (index into `vertices`, triangle id)."""
-        live = self.live_triangles()
-        slot = np.full(self.n_vertices, -1, np.int64)
-        slot[vertices] = np.arange(len(vertices))
-        owner = slot[self.triangles[live]]
-        rows, corner = np.nonzero(owner >= 0)
-        return owner[rows, corner], live[rows]
+        (index into `vertices`, triangle id), walked over edge-neighbours from the
+        vertex's `vertex_triangle` one way round, and the other way where a border stops
+        the walk, so the cost follows the fans' sizes, not the mesh's."""
+        start = self.vertex_triangle[vertices]
+        owners, fans, border = [np.arange(len(vertices))], [start], [start[:0]]
+        rows = owners[0]
+        for turn in (0, 2):  # across the edge leaving the vertex, then the edge entering it
+            current = start[rows]
+            while len(rows):
+                corner = np.argmax(self.triangles[current] == vertices[rows, None], axis=1)
+                current = self.neighbours[current, (corner + turn) % 3]
+                if turn == 0:
+                    border.append(rows[current < 0])
+                step = (current >= 0) & (current != start[rows])
+                rows, current = rows[step], current[step]
+                owners.append(rows)
+                fans.append(current)
+            rows = np.concatenate(border)
+        return np.concatenate(owners), np.concatenate(fans)
 
     def move_vertices(self, vertices: np.ndarray, positions: np.ndarray) -> None:
         """Move the distinct vertex ids `vertices` (k,) to (k, 3) `positions` and update
@@ -118,6 +134,7 @@ class WorkingMesh:
         self.n_vertices += len(positions)
         self.vertices = _fit(self.vertices, self.n_vertices)
         self.vertices[first:self.n_vertices] = positions
+        self.vertex_triangle = _fit(self.vertex_triangle, self.n_vertices)
         return np.arange(first, self.n_vertices)
 
     def replace(self, removed: np.ndarray, removed_fan: np.ndarray, fans: np.ndarray,
@@ -136,8 +153,10 @@ class WorkingMesh:
         ring_previous = np.empty(m, np.int64)
         ring_previous[ring_next] = np.arange(m)
         self.alive[removed] = False
+        self.n_live += m - len(removed)
         self.successor[removed] = first + removed_fan
         self.triangles[ids] = fans
+        self.vertex_triangle[fans.ravel()] = np.repeat(ids, 3)
         self.neighbours[ids] = np.stack([outer, first + ring_next, first + ring_previous], axis=1)
         self.alive[ids] = True
         self.centres[ids], self.radii[ids], self.ratios[ids] = fan_balls

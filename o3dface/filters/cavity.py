@@ -188,7 +188,7 @@ def _insert_all(work: WorkingMesh, points: np.ndarray, triangles: np.ndarray, ra
     reads, the rest wait for the next round, in the same order."""
     pending = np.random.default_rng(0).permutation(len(points))
     while len(pending):
-        size = max(_MIN_WINDOW, int(_WINDOW * work.alive[:work.n_triangles].sum()))
+        size = max(_MIN_WINDOW, int(_WINDOW * work.n_live))
         window = pending[:size]
         resolved, triangles[window] = _insert_batch(work, points[window], triangles[window],
                                                     radius, params, counts, pinned)
@@ -217,14 +217,9 @@ def _insert_batch(work: WorkingMesh, t: np.ndarray, triangles: np.ndarray, radiu
     fan_owner, fan = work.vertex_fans(merged)
     writer = np.concatenate([merge[first][fan_owner], grow[cavities.rows[inserts[cavities.rows]]]])
     written = np.concatenate([fan, cavities.facets[inserts[cavities.rows]]])
-    first_writer = np.full(work.n_triangles, len(t))
-    np.minimum.at(first_writer, written, writer)
     reader = np.concatenate([np.arange(len(t)), writer, grow[cavities.rows], grow[cavities.rows_across]])
     read = np.concatenate([f0, written, cavities.facets, cavities.across])
-    read_ok = read >= 0
-    stale = np.zeros(len(t), bool)
-    stale[reader[read_ok][first_writer[read[read_ok]] < reader[read_ok]]] = True
-    resolved = ~stale
+    resolved = ~_read_after_write(reader, read, writer, written, len(t))
     counts["rejected_fixed"] += int(np.count_nonzero(resolved & close & pinned[nearest]))
     counts["rejected_visibility"] += int(np.count_nonzero(resolved[grow] & cavities.blocked))
     counts["rejected_curvature"] += int(np.count_nonzero(resolved[grow] & curved))
@@ -239,3 +234,18 @@ def _insert_batch(work: WorkingMesh, t: np.ndarray, triangles: np.ndarray, radiu
         counts["face_splits"] += int(np.count_nonzero(cavities.size[chosen] == 1))
         counts["cavity_total"] += int(cavities.size[chosen].sum())
     return resolved, f0
+
+
+def _read_after_write(reader, read, writer, written, n: int) -> np.ndarray:
+    """(n,) which points read a triangle (`read`, -1 for none) that a point before them
+    writes: pairs (point, triangle id) of reads and writes."""
+    stale = np.zeros(n, bool)
+    if not len(written):
+        return stale
+    order = np.lexsort((writer, written))
+    triangle, first = np.unique(written[order], return_index=True)
+    first_writer = writer[order][first]
+    at = np.minimum(np.searchsorted(triangle, read), len(triangle) - 1)
+    hit = (read >= 0) & (triangle[at] == read)
+    stale[reader[hit][first_writer[at[hit]] < reader[hit]]] = True
+    return stale
