@@ -31,7 +31,7 @@ from ._geometry import cross
 from .quality import QualityReport, make_mesh, measure, mesh_arrays, triangle_normals
 
 
-_POLAR_ITERATIONS = 30
+_POLAR_ITERATIONS = 20
 
 
 @dataclass(frozen=True)
@@ -126,18 +126,15 @@ def solve_springs(rest: np.ndarray, current: np.ndarray, edges: np.ndarray, fixe
     system = (laplacian + params.bending_weight * (uniform.T @ uniform)).tocsr()
     free = np.flatnonzero(~fixed)
     x = _rigid_initial_guess(rest, current, fixed)
+    springs = _Springs.build(rest, edges, uniform, params.bending_weight)
     if len(free) == 0:
-        return x, _spring_energy(rest, x, edges, _rotations(rest, x, edges, uniform, params))
+        return x, springs.energy(x, springs.rotations(x))
     solve = _factorize_spd(system[free][:, free].tocsc())
     coupling = system[free][:, np.flatnonzero(fixed)]
-    delta_rest = uniform @ rest
     for _ in range(params.iterations):
-        rotations = _rotations(rest, x, edges, uniform, params)
-        rhs = _right_hand_side(rest, edges, rotations, n)
-        rhs += params.bending_weight * (uniform.T @ np.einsum("nij,nj->ni", rotations, delta_rest))
-        rhs_free = rhs[free] - coupling @ x[fixed]
-        x[free] = np.column_stack([solve(rhs_free[:, k]) for k in range(3)])
-    return x, _spring_energy(rest, x, edges, _rotations(rest, x, edges, uniform, params))
+        rhs = springs.right_hand_side(springs.rotations(x))
+        x[free] = solve(rhs[free] - coupling @ x[fixed])
+    return x, springs.energy(x, springs.rotations(x))
 
 
 def unique_edges(triangles: np.ndarray) -> np.ndarray:
@@ -211,39 +208,73 @@ def _rigid_initial_guess(rest: np.ndarray, current: np.ndarray, fixed: np.ndarra
     return x
 
 
-def _rotations(rest, x, edges, uniform, params) -> np.ndarray:
-    """(n, 3, 3) best rotation per vertex for the current positions (the local step)."""
-    n = len(rest)
-    i, j = np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]]
-    outer = np.einsum("ea,eb->eab", rest[i] - rest[j], x[i] - x[j]).reshape(-1, 9)
-    scatter = sp.coo_matrix((np.ones(len(i)), (i, np.arange(len(i)))), shape=(n, len(i))).tocsr()
-    cov = (scatter @ outer).reshape(n, 3, 3)
-    cov += params.bending_weight * np.einsum("na,nb->nab", uniform @ rest, uniform @ x)
-    return closest_rotations(cov)
+@dataclass(frozen=True)
+class _Springs:
+    """What every local and global step of one solve reuses (the precompute of
+    `solve_springs`): the directed edges (i, j), both ways, (2e,) each, their rest
+    vectors x0_i - x0_j (2e, 3), the (n, 2e) sum over each vertex's edges, the uniform
+    Laplacian, its rest vectors (L x0) (n, 3) and the bending weight mu."""
+    i: np.ndarray
+    j: np.ndarray
+    rest_vectors: np.ndarray
+    scatter: sp.csr_matrix
+    uniform: sp.csr_matrix
+    delta_rest: np.ndarray
+    bending_weight: float
+
+    @staticmethod
+    def build(rest, edges, uniform, bending_weight) -> "_Springs":
+        i, j = np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]]
+        scatter = sp.coo_matrix((np.ones(len(i)), (i, np.arange(len(i)))),
+                                shape=(len(rest), len(i))).tocsr()
+        return _Springs(i, j, rest[i] - rest[j], scatter, uniform, uniform @ rest, bending_weight)
+
+    def rotations(self, x: np.ndarray) -> np.ndarray:
+        """(n, 3, 3) best rotation per vertex for positions x (the local step)."""
+        outer = np.einsum("ea,eb->eab", self.rest_vectors, x[self.i] - x[self.j]).reshape(-1, 9)
+        cov = (self.scatter @ outer).reshape(-1, 3, 3)
+        cov += self.bending_weight * np.einsum("na,nb->nab", self.delta_rest, self.uniform @ x)
+        return closest_rotations(cov)
+
+    def right_hand_side(self, rotations: np.ndarray) -> np.ndarray:
+        """b = sum_j (R_i + R_j)/2 (x0_i - x0_j) + mu L^T (R_i (L x0)_i), (n, 3): the
+        springs' rest vectors and the curvature normals, rotated (the global step)."""
+        rhs = self.scatter @ self._rotated(rotations)
+        return rhs + self.bending_weight * (
+            self.uniform.T @ np.einsum("nij,nj->ni", rotations, self.delta_rest))
+
+    def energy(self, x: np.ndarray, rotations: np.ndarray) -> float:
+        """xi: the sum over the edges of |(x_i - x_j) - (R_i + R_j)/2 (x0_i - x0_j)|^2."""
+        d = (x[self.i] - x[self.j]) - self._rotated(rotations)
+        return 0.5 * float(np.einsum("ea,ea->", d, d))
+
+    def _rotated(self, rotations: np.ndarray) -> np.ndarray:
+        return 0.5 * np.einsum("eab,eb->ea", rotations[self.i] + rotations[self.j], self.rest_vectors)
 
 
 def closest_rotations(cov: np.ndarray) -> np.ndarray:
     """(n, 3, 3) the rotations R maximising trace(R cov) for (n, 3, 3) `cov` (Kabsch:
     R = V U^T for cov = U S V^T). R is the orthogonal polar factor of cov^T, found by
-    scaled Newton iterations X <- (g X + (g X)^-T) / 2 (Higham), several times faster
-    than a batched SVD; rows that are near singular, reflect (det <= 0) or do not
-    converge take the SVD."""
+    scaled Newton iterations X <- (g X + (g X)^-T) / 2 (Higham) on the rows not yet
+    converged, several times faster than a batched SVD; rows that are near singular,
+    reflect (det <= 0) or do not converge take the SVD."""
     x = np.swapaxes(cov, 1, 2).copy()
     size = np.linalg.norm(x.reshape(-1, 9), axis=1)
     use_svd = _determinants(x) <= 1e-9 * size ** 3
-    x[use_svd] = np.eye(3)
+    rows = np.flatnonzero(~use_svd)
     for _ in range(_POLAR_ITERATIONS):
-        cofactor = np.stack([cross(x[:, 1], x[:, 2]), cross(x[:, 2], x[:, 0]),
-                             cross(x[:, 0], x[:, 1])], axis=1)
-        det = np.einsum("ni,ni->n", x[:, 0], cofactor[:, 0])
-        norm = np.linalg.norm(x.reshape(-1, 9), axis=1)
-        gain = np.sqrt(np.linalg.norm(cofactor.reshape(-1, 9), axis=1) / np.abs(det) / norm)
-        step = 0.5 * (gain[:, None, None] * x + cofactor / (gain * det)[:, None, None])
-        change = np.abs(step - x).max(axis=(1, 2))
-        x = step
-        if change.max() < 1e-13:
+        if not len(rows):
             break
-    use_svd |= change >= 1e-13
+        y = x[rows]
+        cofactor = np.stack([cross(y[:, 1], y[:, 2]), cross(y[:, 2], y[:, 0]),
+                             cross(y[:, 0], y[:, 1])], axis=1)
+        det = np.einsum("ni,ni->n", y[:, 0], cofactor[:, 0])
+        gain = np.sqrt(np.linalg.norm(cofactor.reshape(-1, 9), axis=1)
+                       / (np.abs(det) * np.linalg.norm(y.reshape(-1, 9), axis=1)))
+        step = 0.5 * (gain[:, None, None] * y + cofactor / (gain * det)[:, None, None])
+        x[rows] = step
+        rows = rows[np.abs(step - y).reshape(-1, 9).max(axis=1) >= 1e-13]
+    use_svd[rows] = True
     if use_svd.any():
         u, _, vt = np.linalg.svd(cov[use_svd])
         flip = np.sign(np.linalg.det(np.einsum("nab,nbc->nac", u, vt)))
@@ -254,19 +285,3 @@ def closest_rotations(cov: np.ndarray) -> np.ndarray:
 
 def _determinants(x: np.ndarray) -> np.ndarray:
     return np.einsum("ni,ni->n", x[:, 0], cross(x[:, 1], x[:, 2]))
-
-
-def _right_hand_side(rest, edges, rotations, n) -> np.ndarray:
-    """b_i = sum_j (R_i + R_j)/2 (x0_i - x0_j), the springs' rest vectors rotated."""
-    i, j = edges[:, 0], edges[:, 1]
-    vec = np.einsum("eab,eb->ea", 0.5 * (rotations[i] + rotations[j]), rest[i] - rest[j])
-    rhs = np.zeros((n, 3))
-    np.add.at(rhs, i, vec)
-    np.add.at(rhs, j, -vec)
-    return rhs
-
-
-def _spring_energy(rest, x, edges, rotations) -> float:
-    i, j = edges[:, 0], edges[:, 1]
-    d = (x[i] - x[j]) - 0.5 * np.einsum("eab,eb->ea", rotations[i] + rotations[j], rest[i] - rest[j])
-    return float(np.einsum("ea,ea->", d, d))
