@@ -59,8 +59,9 @@ class Cavities:
 
     def _grow(self, p: np.ndarray) -> None:
         """Try every queued boundary slot of every cavity, a level a pass, until no cavity
-        has one left or room for another facet."""
-        work, params, most = self.work, self.params, self.params.max_cavity
+        has one left or room for another facet. A try is a row (cavity, slot, facet g,
+        corner j of g where the edge starts, third vertex c)."""
+        most = self.params.max_cavity
         while True:
             live = np.flatnonzero((self.head < self.tail) & (self.size < most))
             if not len(live):
@@ -69,34 +70,39 @@ class Cavities:
             act = np.repeat(live, counts)
             slot = self.queue[act, self.head[act] + _ranks(counts)]
             self.head[live] = self.tail[live]
-            f, k = self.edge_facet[act, slot], self.edge_corner[act, slot]
-            g = work.neighbours[f, k]
-            ok = g >= 0
-            act, slot, g, f, k = act[ok], slot[ok], g[ok], f[ok], k[ok]
-            b = work.triangles[f, NEXT[k]]
-            j = np.argmax(work.triangles[g] == b[:, None], axis=1)
-            c = work.triangles[g, (j + 2) % 3]
-            gap = p[act] - work.centres[g]
-            ok = ~(self.loop[act] == c[:, None]).any(axis=1) & (
-                np.einsum("ij,ij->i", gap, gap) < work.radii[g] ** 2)
-            act, slot, g, j, c = act[ok], slot[ok], g[ok], j[ok], c[ok]
-            flat_c = _flatten(work.vertices[c], p[act], self.normal[act])
-            if params.modified:
-                ok = self._visible(act, slot, g, c, flat_c)
-                act, slot, g, j, c, flat_c = act[ok], slot[ok], g[ok], j[ok], c[ok], flat_c[ok]
-            keys = act * work.n_vertices + c
+            tries = self._across(act, slot, p)
+            flat_c = _flatten(self.work.vertices[tries[:, 4]], p[tries[:, 0]], self.normal[tries[:, 0]])
+            if self.params.modified:
+                ok = self._visible(tries, flat_c)
+                tries, flat_c = tries[ok], flat_c[ok]
+            keys = tries[:, 0] * self.work.n_vertices + tries[:, 4]
             order = np.argsort(keys, kind="stable")
-            first = np.ones(len(act), bool)
+            first = np.ones(len(keys), bool)
             first[order[1:][keys[order][1:] == keys[order][:-1]]] = False
-            act, slot, g, j, c, flat_c = act[first], slot[first], g[first], j[first], c[first], flat_c[first]
-            rank = _ranks_in_runs(act)
-            ok = rank < most - self.size[act]
-            self._join(act[ok], slot[ok], g[ok], j[ok], c[ok], flat_c[ok], rank[ok])
+            tries, flat_c = tries[first], flat_c[first]
+            rank = _ranks_in_runs(tries[:, 0])
+            ok = rank < most - self.size[tries[:, 0]]
+            self._join(tries[ok], flat_c[ok], rank[ok])
 
-    def _join(self, act, slot, g, j, c, flat_c, rank) -> None:
-        """Facets g join across the edges leaving `slot` (distinct slots; `rank` numbers a
-        cavity's joins of the pass); their third vertices c (tangent offsets `flat_c`)
-        enter the loop after it; their two other edges are queued."""
+    def _across(self, act: np.ndarray, slot: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """The tries (k, 5) over the edges leaving `slot` of cavities `act` whose facet g
+        across has a diametral ball holding p and a third vertex c not in the loop."""
+        work = self.work
+        f, k = self.edge_facet[act, slot], self.edge_corner[act, slot]
+        g = work.neighbours[f, k]
+        corners = work.triangles[g]
+        j = np.argmax(corners == work.triangles[f, NEXT[k]][:, None], axis=1)
+        c = corners[np.arange(len(g)), (j + 2) % 3]
+        gap = p[act] - work.centres[g]
+        ok = (g >= 0) & (np.einsum("ij,ij->i", gap, gap) < work.radii[g] ** 2)
+        ok &= ~(self.loop[act] == c[:, None]).any(axis=1)
+        return np.stack([act, slot, g, j, c], axis=1)[ok]
+
+    def _join(self, tries: np.ndarray, flat_c: np.ndarray, rank: np.ndarray) -> None:
+        """The tries' facets g join across the edges leaving their slots (distinct slots;
+        `rank` numbers a cavity's joins of the pass); their third vertices c (tangent
+        offsets `flat_c`) enter the loop after the slot; their two other edges are queued."""
+        act, slot, g, j, c = tries.T
         base = self.size[act] + rank
         new = base + 2
         self.loop[act, new], self.flat[act, new] = c, flat_c
@@ -111,11 +117,12 @@ class Cavities:
         self.size += joined
         self.tail += 2 * joined
 
-    def _visible(self, act, slot, g, c, flat_c) -> np.ndarray:
-        """Modified-cavity tests for new boundary vertices c replacing the edges (a, b)
-        leaving `slot`: the new fan facets (a, c, t) and (c, b, t) do not fold (in the
+    def _visible(self, tries: np.ndarray, flat_c: np.ndarray) -> np.ndarray:
+        """Modified-cavity tests of the tries, whose c replace the edges (a, b) leaving
+        their slots: the new fan facets (a, c, t) and (c, b, t) do not fold (in the
         tangent plane at p and in 3D against the normal) and the sight line t-c does not
         pierce the cavity's facets nor the facets g tried before it in the pass."""
+        act, slot, g, _, c = tries.T
         work, t, normal = self.work, self.t[act], self.normal[act]
         then = self.after[act, slot]
         va, vb = work.vertices[self.loop[act, slot]], work.vertices[self.loop[act, then]]
@@ -129,13 +136,11 @@ class Cavities:
         rows = act[tried]
         column = self.size[rows] + _ranks_in_runs(rows)
         self.members[rows, column] = g[tried]
-        pair_row = np.repeat(tried, column)
-        member = np.arange(len(pair_row)) - np.repeat(np.cumsum(column) - column, column)
-        corners = work.corners(self.members[act[pair_row], member])[:, None]
+        pair = np.repeat(tried, column)
+        corners = work.corners(self.members[act[pair], _ranks(column)])
         self.members[rows, column] = -1
-        pierced = segments_pierce(t[pair_row], vc[pair_row], corners[..., 0, :],
-                                  corners[..., 1, :], corners[..., 2, :])[:, 0]
-        ok[pair_row[pierced]] = False
+        pierced = segments_pierce(t[pair], vc[pair], corners[:, 0], corners[:, 1], corners[:, 2])
+        ok[pair[pierced]] = False
         return ok
 
     def _finish(self) -> None:

@@ -67,19 +67,18 @@ def _dots(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def segments_pierce(start: np.ndarray, end: np.ndarray, a: np.ndarray, b: np.ndarray,
                     c: np.ndarray, eps: float = 1e-9) -> np.ndarray:
-    """(m, k) True where the open segment start-end, (m, 3) each, crosses the interior of
-    triangle (a, b, c), (m, k, 3) each (Moller-Trumbore; touching an edge or an end does
-    not count)."""
-    direction = (end - start)[:, None]
-    length = np.linalg.norm(direction, axis=2)
+    """(m,) True where the open segment start-end crosses the interior of triangle
+    (a, b, c), (m, 3) each (Moller-Trumbore; touching an edge or an end does not count)."""
+    direction = end - start
     e1, e2 = b - a, c - a
     pvec = cross(direction, e2)
-    det = np.einsum("mki,mki->mk", e1, pvec)
-    valid = np.abs(det) > eps * np.linalg.norm(e1, axis=2) * np.linalg.norm(e2, axis=2) * length
+    det = _dots(e1, pvec)
+    scale = np.sqrt(_dots(e1, e1) * _dots(e2, e2) * _dots(direction, direction))
+    valid = np.abs(det) > eps * scale
     inverse = 1.0 / np.where(valid, det, 1.0)
-    tvec = start[:, None] - a
-    u = np.einsum("mki,mki->mk", tvec, pvec) * inverse
+    tvec = start - a
+    u = _dots(tvec, pvec) * inverse
     qvec = cross(tvec, e1)
-    v = np.einsum("mki,mki->mk", qvec, np.broadcast_to(direction, qvec.shape)) * inverse
-    s = np.einsum("mki,mki->mk", e2, qvec) * inverse
+    v = _dots(qvec, direction) * inverse
+    s = _dots(e2, qvec) * inverse
     return valid & (u > eps) & (v > eps) & (u + v < 1 - eps) & (s > eps) & (s < 1 - eps)
