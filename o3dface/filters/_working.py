@@ -15,19 +15,32 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import MeshError
-from ._geometry import closest_points_on_triangles, squared_distances_to_triangles
-from .quality import circumcentres, radius_edge_ratios
+from ._geometry import cross, closest_points_on_triangles, squared_distances_to_triangles
 
 NEXT = np.array([1, 2, 0])  # the corner after corner k
+_TINY = 1e-300
 
 
 def balls(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Diametral balls of the triangles with (m, 3) corners a, b, c: (m, 3) centres (in
-    the triangles' planes), (m,) radii and (m,) radius-edge ratios (inf when degenerate)."""
-    corners = np.stack([a, b, c], axis=1).reshape(-1, 3)
-    ids = np.arange(len(corners)).reshape(-1, 3)
-    centres, radii = circumcentres(corners, ids)
-    return centres, radii, radius_edge_ratios(corners, ids)
+    the triangles' planes), (m,) radii and (m,) radius-edge ratios (inf when degenerate).
+    The measures of `quality.circumcentres` and `quality.radius_edge_ratios`, in one pass
+    over corner arrays, since every round takes them for all its new facets."""
+    u, v = b - a, c - a
+    w = cross(u, v)
+    uu, vv, ww = _dots(u, u), _dots(v, v), _dots(w, w)
+    offset = (uu[:, None] * cross(v, w) + vv[:, None] * cross(w, u)) / (2.0 * np.maximum(ww, _TINY))[:, None]
+    radii = np.sqrt(_dots(offset, offset))
+    third = c - b
+    bc = _dots(third, third)
+    shortest, longest = np.minimum(np.minimum(uu, vv), bc), np.maximum(np.maximum(uu, vv), bc)
+    ratios = np.where(np.sqrt(ww) > 1e-14 * longest,
+                      radii / np.maximum(np.sqrt(shortest), _TINY), np.inf)
+    return a + offset, radii, ratios
+
+
+def _dots(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return np.einsum("ij,ij->i", x, y)
 
 
 class WorkingMesh:
@@ -119,11 +132,10 @@ class WorkingMesh:
             rows = np.concatenate(border)
         return np.concatenate(owners), np.concatenate(fans)
 
-    def move_vertices(self, vertices: np.ndarray, positions: np.ndarray) -> None:
+    def move_vertices(self, vertices: np.ndarray, positions: np.ndarray, fan: np.ndarray) -> None:
         """Move the distinct vertex ids `vertices` (k,) to (k, 3) `positions` and update
-        their triangles' balls."""
+        the balls of their triangles `fan` (from `vertex_fans`)."""
         self.vertices[vertices] = positions
-        _, fan = self.vertex_fans(vertices)
         corners = self.corners(fan)
         self.centres[fan], self.radii[fan], self.ratios[fan] = balls(
             corners[:, 0], corners[:, 1], corners[:, 2])

@@ -223,9 +223,10 @@ def _insert_batch(work: WorkingMesh, t: np.ndarray, triangles: np.ndarray, radiu
     counts["rejected_fixed"] += int(np.count_nonzero(resolved & close & pinned[nearest]))
     counts["rejected_visibility"] += int(np.count_nonzero(resolved[grow] & cavities.blocked))
     counts["rejected_curvature"] += int(np.count_nonzero(resolved[grow] & curved))
-    move = merge[resolved[merge]]
+    move = merge[resolved[merge]]  # each the first of the round to merge with its vertex
     if len(move):
-        work.move_vertices(nearest[move], 0.5 * (work.vertices[nearest[move]] + t[move]))
+        work.move_vertices(nearest[move], 0.5 * (work.vertices[nearest[move]] + t[move]),
+                           fan[resolved[merge[first]][fan_owner]])
         counts["moved"] += len(move)
     chosen = inserts & resolved[grow]
     if chosen.any():
