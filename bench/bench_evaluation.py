@@ -7,8 +7,10 @@ seed 0), in the scan's frame and units. Both one-way directions run at each coun
 `O3DFACE_BENCH_EVAL_SAMPLES` (default 1e5, 1e6): ours is `evaluate.surface_distances`
 (numpy area sampling + Open3D RaycastingScene.compute_distance), the reference is
 `evaluate.reference_distances` (pymeshlab `get_hausdorff_distance`, face sampling). Each
-wall time is the whole call (sampling, acceleration structure, queries). `speedup` is
-the reference's time over ours; `*_rel` are (ours - reference) / reference.
+wall time is the whole call (sampling, acceleration structure, queries), the least of
+`O3DFACE_BENCH_EVAL_REPEATS` (default 3) runs, ours and the reference alternating, so
+that load from other processes on the machine weighs on neither. `speedup` is the
+reference's time over ours; `*_rel` are (ours - reference) / reference.
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ from o3dface.synth import load_subject
 
 SUBDIVISIONS = int(os.environ.get("O3DFACE_BENCH_EVAL_SUBDIVISIONS", "3"))
 SAMPLES = [int(float(s)) for s in os.environ.get("O3DFACE_BENCH_EVAL_SAMPLES", "1e5,1e6").split(",")]
+REPEATS = int(os.environ.get("O3DFACE_BENCH_EVAL_REPEATS", "3"))
 TITLE = (f"Evaluation vs pymeshlab Hausdorff: sample scan subdivided x{SUBDIVISIONS} against the "
          "dense generic deformed onto it (scan units)")
 
@@ -42,12 +45,12 @@ def run() -> list[dict]:
 
 
 def _row(direction: str, sampled, target, samples: int) -> dict:
-    start = time.perf_counter()
-    ours = surface_distances(sampled, target, samples, seed=0)
-    ours_s = time.perf_counter() - start
-    start = time.perf_counter()
-    theirs = reference_distances(sampled, target, samples)
-    ref_s = time.perf_counter() - start
+    ours_s, ref_s = float("inf"), float("inf")
+    for _ in range(REPEATS):
+        ours, seconds = _timed(surface_distances, sampled, target, samples, seed=0)
+        ours_s = min(ours_s, seconds)
+        theirs, seconds = _timed(reference_distances, sampled, target, samples)
+        ref_s = min(ref_s, seconds)
     rel = lambda a, b: (a - b) / b
     return {"direction": direction, "samples": samples, "ours_s": ours_s, "pymeshlab_s": ref_s,
             "speedup": ref_s / ours_s, "speedup_ok": ref_s / ours_s >= 5.0,
@@ -55,3 +58,9 @@ def _row(direction: str, sampled, target, samples: int) -> dict:
             "ours_mean": ours.mean, "ref_mean": theirs.mean, "mean_rel": rel(ours.mean, theirs.mean),
             "ours_max": ours.max, "ref_max": theirs.max, "max_rel": rel(ours.max, theirs.max),
             "ref_count": theirs.count}
+
+
+def _timed(function, *args, **kwargs):
+    start = time.perf_counter()
+    result = function(*args, **kwargs)
+    return result, time.perf_counter() - start
