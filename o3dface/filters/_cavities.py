@@ -25,9 +25,10 @@ class Cavities:
 
     The boundary loop is a linked list of slots per cavity: `loop` (g, L) vertex ids,
     `after` (g, L) the next slot in the mesh's orientation, `edge_facet` / `edge_corner`
-    (g, L) the cavity facet and corner whose edge leaves the slot, `flat` (g, L, 3) the
-    vertex's offset from p in the tangent plane. `blocked` (g,): (modified) a fan facet
-    still folds against the normal at p or the fan winds more than once around p.
+    (g, L) the cavity facet and corner whose edge leaves the slot, `flat` (g, L, 2) the
+    vertex's offset from p in the tangent plane, on the axes `frame` (g, 2, 3). `blocked`
+    (g,): (modified) a fan facet still folds against the normal at p or the fan winds
+    more than once around p.
     `rows` / `facets` / `across`: each cavity facet's cavity row, id and edge-neighbours
     (three entries a facet)."""
 
@@ -37,6 +38,9 @@ class Cavities:
         corners = work.corners(f0)
         normal = cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
         self.normal = normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+        first = corners[:, 1] - corners[:, 0]
+        first /= np.maximum(np.linalg.norm(first, axis=1, keepdims=True), 1e-300)
+        self.frame = np.stack([first, cross(self.normal, first)], axis=1)
         self.members = np.full((g, 2 * most + 2), -1, np.int64)  # room for a pass's tries
         self.members[:, 0] = f0
         self.size = np.ones(g, np.int64)
@@ -49,8 +53,8 @@ class Cavities:
         self.edge_facet[:, :3] = f0[:, None]
         self.edge_corner = np.zeros((g, slots), np.int64)
         self.edge_corner[:, :3] = np.arange(3)
-        self.flat = np.zeros((g, slots, 3))
-        self.flat[:, :3] = _flatten(corners, p[:, None], self.normal[:, None])
+        self.flat = np.zeros((g, slots, 2))
+        self.flat[:, :3] = _flatten(corners, p[:, None], self.frame[:, None])
         self.queue = np.zeros((g, 2 * most + 1), np.int64)
         self.queue[:, :3] = np.arange(3)
         self.head, self.tail = np.zeros(g, np.int64), np.full(g, 3)
@@ -71,7 +75,7 @@ class Cavities:
             slot = self.queue[act, self.head[act] + _ranks(counts)]
             self.head[live] = self.tail[live]
             tries = self._across(act, slot, p)
-            flat_c = _flatten(self.work.vertices[tries[:, 4]], p[tries[:, 0]], self.normal[tries[:, 0]])
+            flat_c = _flatten(self.work.vertices[tries[:, 4]], p[tries[:, 0]], self.frame[tries[:, 0]])
             if self.params.modified:
                 ok = self._visible(tries, flat_c)
                 tries, flat_c = tries[ok], flat_c[ok]
@@ -127,11 +131,10 @@ class Cavities:
         then = self.after[act, slot]
         va, vb = work.vertices[self.loop[act, slot]], work.vertices[self.loop[act, then]]
         vc = work.vertices[c]
-        ok = ~_folds(va, vc, t, normal) & ~_folds(vc, vb, t, normal)
-        for du, dw in ((self.flat[act, slot], flat_c), (flat_c, self.flat[act, then])):
-            sine = np.einsum("ij,ij->i", cross(du, dw), normal)
-            ok &= sine > self.params.min_sine * np.sqrt(
-                np.einsum("ij,ij->i", du, du) * np.einsum("ij,ij->i", dw, dw))
+        ok = ~_folds(np.stack([va, vc]), np.stack([vc, vb]), t, normal).any(axis=0)
+        du, dw = np.stack([self.flat[act, slot], flat_c]), np.stack([flat_c, self.flat[act, then]])
+        sine = _cross2(du, dw)
+        ok &= (sine > self.params.min_sine * np.sqrt(_dots(du, du) * _dots(dw, dw))).all(axis=0)
         tried = np.flatnonzero(ok)
         rows = act[tried]
         column = self.size[rows] + _ranks_in_runs(rows)
@@ -158,8 +161,7 @@ class Cavities:
         b = work.vertices[self.loop[rows, self.after[rows, slots]]]
         folds = _folds(a, b, self.t[rows], self.normal[rows])
         d, e = self.flat[rows, slots], self.flat[rows, self.after[rows, slots]]
-        angle = np.arctan2(np.einsum("ij,ij->i", cross(d, e), self.normal[rows]),
-                           np.einsum("ij,ij->i", d, e))
+        angle = np.arctan2(_cross2(d, e), _dots(d, e))
         winding = np.rint(np.bincount(rows, angle, len(self.t)) / (2 * np.pi))
         self.blocked = (np.bincount(rows, folds, len(self.t)) > 0) | (winding != 1)
 
@@ -218,12 +220,22 @@ def _row_max(values: np.ndarray, rows: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-def _flatten(q: np.ndarray, p: np.ndarray, normal: np.ndarray) -> np.ndarray:
-    """q - p projected onto the tangent plane at p (unit `normal`), (..., 3) each."""
-    d = q - p
-    return d - np.sum(d * normal, axis=-1, keepdims=True) * normal
+def _flatten(q: np.ndarray, p: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """(..., 2) coordinates of q - p in the tangent plane at p, (..., 3) each, with the
+    orthonormal `frame` (..., 2, 3) of that plane."""
+    return np.einsum("...k,...jk->...j", q - p, frame)
+
+
+def _cross2(d: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """(...,) d x e of tangent-plane vectors (..., 2): the sine of the turn from d to e
+    times their lengths, positive counter-clockwise about the normal."""
+    return d[..., 0] * e[..., 1] - d[..., 1] * e[..., 0]
+
+
+def _dots(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return np.einsum("...i,...i->...", x, y)
 
 
 def _folds(a: np.ndarray, b: np.ndarray, t: np.ndarray, normal: np.ndarray) -> np.ndarray:
-    """(m,) the fan facets (a, b, t), (m, 3) each, face against the normal at p."""
-    return np.einsum("ij,ij->i", cross(b - a, t - a), normal) <= 0.0
+    """(...,) the fan facets (a, b, t), (..., 3) each, face against the normal at p."""
+    return _dots(cross(b - a, t - a), normal) <= 0.0

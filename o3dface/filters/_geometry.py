@@ -10,7 +10,7 @@ _TINY = 1e-300
 
 def cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Cross product of (..., 3) arrays; several times faster than np.cross on small input."""
-    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
+    out = np.empty(u.shape if u.shape == v.shape else np.broadcast_shapes(u.shape, v.shape))
     out[..., 0] = u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1]
     out[..., 1] = u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2]
     out[..., 2] = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]

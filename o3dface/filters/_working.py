@@ -93,7 +93,8 @@ class WorkingMesh:
         while len(moved):
             start = found[moved, None]
             ring = self.neighbours[found[moved]]
-            options = np.concatenate([ring, self.neighbours[ring].reshape(-1, 9)], axis=1)
+            second = np.where(np.repeat(ring < 0, 3, axis=1), -1, self.neighbours[ring].reshape(-1, 9))
+            options = np.concatenate([ring, second], axis=1)
             valid = (options >= 0) & (options != start)
             row, column = np.nonzero(valid)
             near2 = np.full(options.shape, np.inf)
