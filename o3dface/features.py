@@ -1,7 +1,9 @@
 """Input points of the calibration (Section 3.1 of the paper): S1, the user's clicks
-on labelled features refined by normalised cross-correlation (NCC), and S2, Harris
-corners on the face matched between neighbouring views by NCC along the epipolar
-band with disparity consistency, chained into tracks across views.
+on labelled features refined by normalised cross-correlation (NCC), and S2, corners on
+the face seen in several views. S2 comes either from following corners from view to
+view (`tracking`, the default: tracks span most views) or from the paper's matching:
+Harris corners matched between neighbouring views by NCC along the epipolar band with
+disparity consistency, chained into tracks across views.
 
 Views are taken in the order of their names, which must follow the head's turn
 (neighbouring names = neighbouring yaws), as `o3dface synth` writes them. Pixels
@@ -21,6 +23,8 @@ from scipy.spatial import cKDTree
 
 from .errors import InputError
 from .io import Features
+from .tracking import (TrackingParams, TrackingReport, affine_prediction, consistent_disparity,
+                       epipolar_distance, face_mask, harris_corners, ncc_patches, track_points)
 
 BASE_SIZE_PX = 1024.0
 
@@ -108,15 +112,25 @@ class MatchReport:
 
 @dataclass(frozen=True)
 class TrackParams:
+    """s2: "track" (corners followed from view to view, `tracking`) or "match" (the
+    paper's pairwise matching, `matches`). Measured on ict:2 (9 views, ±40°, 1024²,
+    0.5 px click noise): focal error 2.3 % with matching, 0.3 % with tracking."""
     clicks: ClickParams = ClickParams()
+    s2: str = "track"
+    tracking: TrackingParams = TrackingParams()
     matches: MatchParams = MatchParams()
+
+    def check(self) -> None:
+        if self.s2 not in ("track", "match"):
+            raise InputError("TrackParams.s2", f"must be 'track' or 'match', got {self.s2!r}")
 
 
 @dataclass(frozen=True)
 class TrackReport:
-    """What `build_tracks` did: S1 and S2 reports, timings {stage: seconds}."""
+    """What `build_tracks` did: S1 and S2 reports (a TrackingReport or a MatchReport),
+    timings {stage: seconds}."""
     clicks: ClickReport
-    matches: MatchReport
+    s2: TrackingReport | MatchReport
     timings: dict = field(default_factory=dict)
 
 
@@ -145,10 +159,12 @@ class Tracks:
 def build_tracks(images: dict, features: Features, params: TrackParams = TrackParams()) -> Tracks:
     """S1 refinement + S2 matching in one call: S1 tracks (labels sorted) first, then
     S2; `Tracks.report` holds the counts per stage and timings."""
+    params.check()
     clock = time.perf_counter()
     s1, clicks = refine_clicks_report(images, features, params=params.clicks)
     timings = {"s1": time.perf_counter() - clock}
-    s2, matches = match_points_report(images, s1, params=params.matches)
+    follow = follow_points_report if params.s2 == "track" else match_points_report
+    s2, s2_report = follow(images, s1, params=params.tracking if params.s2 == "track" else params.matches)
     timings["s2"] = time.perf_counter() - clock - timings["s1"]
     labels = sorted(s1.points)
     sightings = [(s2.views.index(v), i, xy) for i, label in enumerate(labels)
@@ -157,7 +173,7 @@ def build_tracks(images: dict, features: Features, params: TrackParams = TrackPa
     return Tracks(np.concatenate([np.asarray(view, np.int64), s2.view]),
                   np.concatenate([np.asarray(track, np.int64), s2.track + len(labels)]),
                   np.vstack([np.array(xy), s2.xy]), labels + s2.labels, s2.views,
-                  TrackReport(clicks, matches, timings))
+                  TrackReport(clicks, s2_report, timings))
 
 
 def refine_clicks(images: dict, features: Features, *, params: ClickParams = ClickParams()) -> Features:
@@ -188,6 +204,22 @@ def refine_clicks_report(images: dict, features: Features, *,
     return Features(features.size, points), ClickReport(np.concatenate(moved), low)
 
 
+def follow_points(images: dict, s1: Features, *, params: TrackingParams = TrackingParams()) -> Tracks:
+    """S2 tracks (labels None) from corners followed from view to view (`tracking`)."""
+    return follow_points_report(images, s1, params=params)[0]
+
+
+def follow_points_report(images: dict, s1: Features, *,
+                         params: TrackingParams = TrackingParams()) -> tuple[Tracks, TrackingReport]:
+    names, grey = check_inputs(images, s1)
+    s1_xy = [{label: pv[name] for label, pv in s1.points.items() if name in pv} for name in names]
+    positions, report = track_points([grey[n] for n in names], s1_xy, params, scale=max(s1.size) / BASE_SIZE_PX)
+    track, view = np.nonzero(np.isfinite(positions[:, :, 0]))
+    tracks = Tracks(view.astype(np.int64), track.astype(np.int64), positions[track, view],
+                    [None] * len(positions), names)
+    return tracks, report
+
+
 def match_points(images: dict, s1: Features, *, params: MatchParams = MatchParams()) -> Tracks:
     """S2 tracks (labels None) from Harris corners matched between neighbouring views."""
     return match_points_report(images, s1, params=params)[0]
@@ -202,12 +234,13 @@ def match_points_report(images: dict, s1: Features, *,
     if params.clahe > 0:
         clahe = cv2.createCLAHE(clipLimit=params.clahe, tileGridSize=(8, 8))
         grey = [clahe.apply(np.uint8(g)).astype(np.float32) for g in grey]
-    corners = [_corners(g, _face_mask(g.shape, s1, name, params.margin), params, scale)
-               for g, name in zip(grey, names)]
+    s1_xy = [{label: pv[name] for label, pv in s1.points.items() if name in pv} for name in names]
+    corners = [harris_corners(g, face_mask(g.shape, xy, params.margin), params, scale)
+               for g, xy in zip(grey, s1_xy)]
     patch = _odd(params.patch_px * scale)
-    descriptors = [_patches(g, c, patch) for g, c in zip(grey, corners)]
+    descriptors = [ncc_patches(g, c, patch) for g, c in zip(grey, corners)]
     pairs = [(i, j) for i in range(len(names)) for j in range(i + 1, min(i + params.span + 1, len(names)))]
-    matched = [_match_pair(corners, descriptors, s1, names, i, j, params, scale) for i, j in pairs]
+    matched = [_match_pair(corners, descriptors, s1_xy, i, j, params, scale) for i, j in pairs]
     edges = [(i, j, m) for (i, j), (m, _) in zip(pairs, matched)]
     tracks, by_length, dropped = _chain_tracks(corners, edges, names)
     counts = {key: [stats[key] for _, stats in matched] for key in ("candidates", "mutual", "consistent")}
@@ -314,66 +347,29 @@ def _odd(size: float) -> int:
 
 
 # ---------------------------------------------------------------- S2 helpers
-def _face_mask(shape: tuple, s1: Features, view: str, margin: float) -> np.ndarray:
-    """(h, w) uint8 mask: the convex hull of the view's S1 points grown by `margin` x its size."""
-    xy = np.array([per_view[view] for per_view in s1.points.values() if view in per_view])
-    mask = np.zeros(shape, np.uint8)
-    if len(xy) < 3:
-        return mask
-    centre = xy.mean(axis=0)
-    grown = centre + (xy - centre) * (1.0 + 2.0 * margin)
-    hull = cv2.convexHull(np.round(grown).astype(np.int32))
-    return cv2.fillConvexPoly(mask, hull, 255)
-
-
-def _corners(grey: np.ndarray, mask: np.ndarray, params: MatchParams, scale: float) -> np.ndarray:
-    """(n, 2) float64 Harris corners inside `mask`, refined to sub-pixel by cv2.cornerSubPix."""
-    found = cv2.goodFeaturesToTrack(grey, params.max_corners, params.quality, params.min_distance_px * scale,
-                                    mask=mask, blockSize=params.block_px, useHarrisDetector=True, k=params.harris_k)
-    if found is None:
-        return np.zeros((0, 2))
-    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 20, 0.01)
-    refined = cv2.cornerSubPix(grey, found.astype(np.float32), (3, 3), (-1, -1), criteria)
-    return refined.reshape(-1, 2).astype(np.float64)
-
-
-def _patches(grey: np.ndarray, xy: np.ndarray, patch: int) -> np.ndarray:
-    """(n, patch²) float32 zero-mean unit-norm patches around the rounded points (n, 2):
-    the dot product of two rows is their NCC."""
-    half = patch // 2
-    padded = np.pad(grey, half, mode="reflect")
-    col, row = (np.rint(xy).astype(int) + half).T
-    offsets = np.arange(-half, half + 1)
-    rows = padded[row[:, None, None] + offsets[None, :, None], col[:, None, None] + offsets[None, None, :]]
-    flat = rows.reshape(len(xy), -1)
-    flat = flat - flat.mean(axis=1, keepdims=True)
-    return flat / np.maximum(np.linalg.norm(flat, axis=1, keepdims=True), 1e-6)
-
-
-def _match_pair(corners, descriptors, s1: Features, names, i: int, j: int, params: MatchParams, scale: float):
+def _match_pair(corners, descriptors, s1_xy: list, i: int, j: int, params: MatchParams, scale: float):
     """Matches (m, 2) corner indices between views i and j, and counts per stage. First
     mutual NCC matches near the affine prediction from S1; then F (MAGSAC) from them and
     S1, and a second matching restricted to the epipolar band; then disparity consistency."""
     a, b = corners[i], corners[j]
-    shared = [label for label, pv in s1.points.items() if names[i] in pv and names[j] in pv]
-    s1_a = np.array([s1.points[label][names[i]] for label in shared]).reshape(-1, 2)
-    s1_b = np.array([s1.points[label][names[j]] for label in shared]).reshape(-1, 2)
+    shared = sorted(set(s1_xy[i]) & set(s1_xy[j]))
+    s1_a = np.array([s1_xy[i][label] for label in shared]).reshape(-1, 2)
+    s1_b = np.array([s1_xy[j][label] for label in shared]).reshape(-1, 2)
     stats = {"candidates": 0, "mutual": 0, "consistent": 0}
     if len(a) == 0 or len(b) == 0 or len(shared) < 3:
         return np.zeros((0, 2), int), stats
-    affine = cv2.estimateAffine2D(s1_a, s1_b, method=cv2.LMEDS)[0]
+    affine = affine_prediction(s1_xy[i], s1_xy[j])
     predicted = a @ affine[:, :2].T + affine[:, 2]
     ia, ib = _candidates(predicted, b, params.search_px * scale)
     first = _mutual_best(ia, ib, descriptors[i], descriptors[j], params.min_ncc)
     F, _ = cv2.findFundamentalMat(np.vstack([s1_a, a[first[:, 0]]]), np.vstack([s1_b, b[first[:, 1]]]),
                                   cv2.USAC_MAGSAC, params.ransac_px * scale, 0.999, 10000)
     if F is not None and F.shape == (3, 3):
-        lines = np.hstack([a[ia], np.ones((len(ia), 1))]) @ F.T
-        band = np.abs(np.einsum("ij,ij->i", lines[:, :2], b[ib]) + lines[:, 2]) / np.linalg.norm(lines[:, :2], axis=1)
-        ia, ib = ia[band <= params.band_px * scale], ib[band <= params.band_px * scale]
+        band = epipolar_distance(F, a[ia], b[ib]) <= params.band_px * scale
+        ia, ib = ia[band], ib[band]
     matches = _mutual_best(ia, ib, descriptors[i], descriptors[j], params.min_ncc)
     stats["candidates"], stats["mutual"] = len(ia), len(matches)
-    matches = matches[_consistent(a[matches[:, 0]], b[matches[:, 1]], params, scale)]
+    matches = matches[consistent_disparity(a[matches[:, 0]], b[matches[:, 1]], params, scale)]
     stats["consistent"] = len(matches)
     return matches, stats
 
@@ -397,18 +393,6 @@ def _is_best(keys: np.ndarray, score: np.ndarray) -> np.ndarray:
     best = np.zeros(len(keys), bool)
     best[order[np.r_[True, keys[order][1:] != keys[order][:-1]]]] = True
     return best
-
-
-def _consistent(xa: np.ndarray, xb: np.ndarray, params: MatchParams, scale: float) -> np.ndarray:
-    """(m,) bool: the displacement xb - xa is within disparity_px of the median
-    displacement of the match's `neighbours` nearest matches (in the first view)."""
-    k = min(params.neighbours, len(xa) - 1)
-    if k < 2:
-        return np.zeros(len(xa), bool)
-    shift = xb - xa
-    neighbours = cKDTree(xa).query(xa, k + 1)[1][:, 1:]
-    median = np.median(shift[neighbours], axis=1)
-    return np.linalg.norm(shift - median, axis=1) <= params.disparity_px * scale
 
 
 def _chain_tracks(corners, edges, names) -> tuple[Tracks, dict, int]:

@@ -24,7 +24,7 @@ import numpy as np
 
 from o3dface.calib.calibrate import calibrate
 from o3dface.errors import InputError
-from o3dface.features import TrackParams, build_tracks
+from o3dface.features import build_tracks
 from o3dface.pipeline import ReconstructParams
 from o3dface.io import read_cameras, read_features, read_images
 from o3dface.synth import SynthParams, load_subject, make_dataset
@@ -39,7 +39,7 @@ def main(argv=None) -> int:
         for spec in args.subjects:
             subject = load_subject(spec)
             print(f"\n{spec}: {args.views} views ±{args.yaw:g}°, {size[0]}x{size[1]}, "
-                  f"click noise {args.noise:g} px, S2 span {args.span}")
+                  f"click noise {args.noise:g} px, S2 by {args.s2}" + (f" (span {args.span})" if args.s2 == "match" else ""))
             print("  ".join(f"{c:>13}" for c in COLUMNS))
             rows = []
             for seed in range(args.first_seed, args.first_seed + args.seeds):
@@ -48,20 +48,20 @@ def main(argv=None) -> int:
                                      size=size, seed=seed)
                 with contextlib.redirect_stdout(io.StringIO()):
                     make_dataset(subject, folder, params)
-                rows.append(_row(folder, seed, args.span))
+                rows.append(_row(folder, seed, args.s2, args.span))
             _print_summary(rows)
     return 0
 
 
-def _row(folder: Path, seed: int, span: int) -> dict:
+def _row(folder: Path, seed: int, s2: str, span: int) -> dict:
     """One calibration against the dataset's ground truth (or its failure)."""
     truth = read_cameras(folder / "cameras.json")
     photos = read_images(sorted((folder / "images").glob("*.png")))
     clicks = read_features(folder / "features.json", image_size=tuple(truth.size), views=list(photos))
     start = time.perf_counter()
     try:
-        matches = replace(ReconstructParams().features.matches, span=span)
-        tracks = build_tracks(photos, clicks, TrackParams(matches=matches))
+        features = ReconstructParams().features
+        tracks = build_tracks(photos, clicks, replace(features, s2=s2, matches=replace(features.matches, span=span)))
         n_s1 = sum(label is not None for label in tracks.labels)
         calibration = calibrate(tracks.observations(), tuple(truth.size))
     except InputError as error:
@@ -118,7 +118,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--yaw", type=float, default=40.0, help="yaw spread ±DEG (default: 40)")
     p.add_argument("--size", default="1024x1024", help="image size WxH (default: 1024x1024)")
     p.add_argument("--noise", type=float, default=0.5, help="click noise std, px (default: 0.5)")
-    p.add_argument("--span", type=int, default=1, help="S2: match view i with i+1..i+SPAN (default: 1)")
+    p.add_argument("--s2", choices=("track", "match"), default="track",
+                   help="S2 from corners followed across views or matched pairwise (default: track)")
+    p.add_argument("--span", type=int, default=1, help="S2 matching: view i with i+1..i+SPAN (default: 1)")
     return p
 
 

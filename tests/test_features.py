@@ -7,8 +7,9 @@ import open3d as o3d
 import pytest
 
 from o3dface.errors import InputError
-from o3dface.features import (ClickParams, Tracks, build_tracks, match_patch, match_points,
+from o3dface.features import (ClickParams, TrackParams, Tracks, build_tracks, match_patch, match_points,
                               refine_clicks)
+from o3dface.tracking import TrackingReport, track_points
 from o3dface.io import Features, read_cameras, read_features, read_image, read_landmarks, read_mesh
 from o3dface.synth import SynthParams, load_subject, make_dataset
 
@@ -26,10 +27,16 @@ def sample(tmp_path_factory):
     return _load(out)
 
 
-@pytest.fixture(scope="module")
-def sample_tracks(sample):
+@pytest.fixture(scope="module", params=["track", "match"])
+def sample_tracks(sample, request):
     images, features, *_ = sample
-    return build_tracks(images, features)
+    return build_tracks(images, features, TrackParams(s2=request.param))
+
+
+@pytest.fixture(scope="module")
+def followed_and_matched(sample):
+    images, features, *_ = sample
+    return [build_tracks(images, features, TrackParams(s2=method)) for method in ("track", "match")]
 
 
 def _click_errors(features: Features, cameras, landmarks) -> np.ndarray:
@@ -99,12 +106,44 @@ def test_s2_points_lie_on_the_scan(sample, sample_tracks):
 def test_tracks_hold_one_sighting_per_view_and_report_their_stages(sample_tracks):
     pairs = np.stack([sample_tracks.view, sample_tracks.track], axis=1)
     assert len(np.unique(pairs, axis=0)) == len(pairs)
-    report = sample_tracks.report.matches
-    assert len(report.corners) == 9 and len(report.mutual) == 8
-    assert all(c <= m <= n for c, m, n in zip(report.consistent, report.mutual, report.candidates))
+    report = sample_tracks.report.s2
+    if isinstance(report, TrackingReport):
+        assert len(report.seeded) == 9 and all(k <= f for f, k in zip(report.followed, report.kept))
+    else:
+        assert len(report.corners) == 9 and len(report.mutual) == 8
+        assert all(c <= m <= n for c, m, n in zip(report.consistent, report.mutual, report.candidates))
     s2 = np.array([label is None for label in sample_tracks.labels])
     lengths, counts = np.unique(np.bincount(sample_tracks.track)[s2], return_counts=True)
     assert dict(zip(lengths.tolist(), counts.tolist())) == report.tracks_by_length
+
+
+def test_followed_tracks_span_more_views_and_reproject_closer_than_matched_ones(sample, followed_and_matched):
+    _, _, cameras, _, _ = sample
+    spans, medians = [], []
+    for tracks in followed_and_matched:
+        s2 = np.array([label is None for label in tracks.labels])
+        spans.append(np.mean(np.bincount(tracks.track)[s2]))
+        medians.append(np.median(_triangulate(tracks, cameras)[1][s2[tracks.track]]))
+    assert spans[0] >= 3.0 and spans[0] > 1.2 * spans[1]
+    assert medians[0] < 0.3 and medians[0] < medians[1]
+
+
+def test_tracking_recovers_a_known_affine_motion():
+    """View b is view a under a known affine map (a foreshortening and a sub-pixel shift):
+    every followed corner must land on its image under that map."""
+    rng = np.random.default_rng(3)
+    a = cv2.GaussianBlur(rng.uniform(0, 255, (400, 400)).astype(np.float32), (0, 0), 2.5)
+    a = 255 * (a - a.min()) / np.ptp(a)
+    affine = np.array([[0.94, 0.03, 9.3], [-0.02, 1.01, -4.6]])
+    b = cv2.warpAffine(a, affine, (400, 400), flags=cv2.INTER_CUBIC)
+    clicks = np.array([[120, 120], [200, 110], [280, 120], [130, 200], [200, 200], [270, 200],
+                       [140, 280], [200, 290], [260, 280]], float)
+    s1 = [{f"l{i}": xy for i, xy in enumerate(clicks)},
+          {f"l{i}": xy for i, xy in enumerate(clicks @ affine[:, :2].T + affine[:, 2])}]
+    positions, report = track_points([a, b], s1)
+    assert len(positions) >= 100 and report.tracks_by_length == {2: len(positions)}
+    expected = positions[:, 0] @ affine[:, :2].T + affine[:, 2]
+    assert np.median(np.linalg.norm(positions[:, 1] - expected, axis=1)) < 0.05
 
 
 def test_observations_number_the_s1_tracks_first():

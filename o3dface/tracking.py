@@ -1,0 +1,323 @@
+"""S2 tracks followed from view to view (our reading of Section 3.1 of the paper, where
+its matching is vague): Harris corners on the face, each followed into the next view
+by pyramidal Lucas-Kanade (OpenCV) from the affine prediction of S1, kept while the
+step is undone by tracking back (forward-backward check), the patches still correlate
+(NCC), the point lies in the epipolar band of F (MAGSAC on S1 and the steps) and its
+displacement agrees with its neighbours' (disparity consistency).
+
+Why: corners detected anew in every view and matched pairwise rarely chain across more
+than two views, and a focal length seen through two-view tracks is poorly determined.
+A followed corner stays one surface point from its first view to its last, so tracks
+span most views. Measured on `ict:2` (9 views, ±40°, 1024²): the focal length's standard
+deviation falls from 1.25 % with matched pairs to a few tenths of a percent.
+
+Also the corner, patch and consistency primitives that S2 matching (`features`) shares.
+Positions follow DESIGN.md (OpenCV pixels); distances are given for a 1024-pixel image
+and scaled with max(w, h) / 1024 (`scale`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .errors import InputError
+
+
+@dataclass(frozen=True)
+class TrackingParams:
+    """Corners: `max_corners` per view, Harris response above `quality` x the strongest,
+    `min_distance_px` apart (also from the tracks a view already holds), `block_px`
+    window, Harris k, inside the S1 hull grown by `margin` x its size. Steps: Lucas-Kanade
+    window `window_px`, `levels` pyramid levels; a step is kept when tracking back lands
+    within `max_back_px`, the `patch_px` patches correlate with NCC >= `min_ncc`, the point
+    is within `band_px` of its epipolar line (MAGSAC, `ransac_px`) and within
+    `disparity_px` of the median displacement of its `neighbours` nearest points.
+    Re-measurement against the seed view: local affine map from `refine_neighbours`
+    tracks, a Gaussian window of `weight_sigma` x the half-window (the warp is affine only
+    near the centre: a wider window shifts the match on curved skin), at most
+    `max_refine_px` from the followed position. clahe: CLAHE clip limit (0 = off)."""
+    max_corners: int = 4000
+    quality: float = 3e-4
+    min_distance_px: float = 6.0
+    block_px: int = 5
+    harris_k: float = 0.04
+    margin: float = 0.45
+    window_px: int = 21
+    levels: int = 3
+    max_back_px: float = 0.3
+    patch_px: int = 15
+    min_ncc: float = 0.8
+    band_px: float = 1.5
+    ransac_px: float = 1.0
+    neighbours: int = 8
+    disparity_px: float = 3.0
+    refine_neighbours: int = 12
+    weight_sigma: float = 0.35
+    max_refine_px: float = 2.0
+    clahe: float = 2.0
+
+    def check(self) -> None:
+        if (self.max_corners < 1 or self.window_px < 5 or self.levels < 0 or self.patch_px < 3
+                or self.neighbours < 2 or self.refine_neighbours < 3 or min(
+                    self.max_back_px, self.band_px, self.min_distance_px, self.weight_sigma, self.max_refine_px) <= 0):
+            raise InputError("TrackingParams", "max_corners >= 1, window_px >= 5, levels >= 0, "
+                                               "patch_px >= 3, neighbours >= 2, refine_neighbours >= 3 and positive "
+                                               "distances are required")
+
+
+@dataclass(frozen=True)
+class TrackingReport:
+    """S2 counts: `seeded` new corners per view; per step (from view a to b, in the order
+    taken) `steps` (a, b), `followed` points tracked into b and `kept` those that passed
+    every check; `tracks_by_length` {views seen: tracks}."""
+    seeded: list
+    steps: list
+    followed: list
+    kept: list
+    tracks_by_length: dict
+
+
+def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParams(), *,
+                 scale: float = 1.0) -> tuple[np.ndarray, TrackingReport]:
+    """Follow corners through views in turning order.
+
+    grey: per view (h, w) float32 grey image; s1_xy: per view {label: (2,) pixels} of the
+    S1 points. Returns positions (n_tracks, n_views, 2) float64 pixels, NaN where a track
+    is not seen, every track seen in two views or more, and the report. Views are seeded
+    from the middle outwards: each seeds the corners not already near a track's sighting
+    there and follows them towards both ends of the turn."""
+    params.check()
+    images = _prepared(grey, params.clahe)
+    masks = [face_mask(g.shape, xy, params.margin) for g, xy in zip(grey, s1_xy)]
+    n = len(images)
+    positions, seeds = np.full((0, n, 2), np.nan), np.zeros(0, np.int64)
+    seeded, steps, followed, kept = [], [], [], []
+    for view in sorted(range(n), key=lambda v: (abs(v - (n - 1) / 2), v)):
+        corners = harris_corners(images[view], masks[view], params, scale)
+        held = positions[:, view][np.isfinite(positions[:, view, 0])]
+        if len(held) and len(corners):
+            corners = corners[cKDTree(held).query(corners)[0] >= params.min_distance_px * scale]
+        new = np.full((len(corners), n, 2), np.nan)
+        new[:, view] = corners
+        seeded.append(len(corners))
+        for direction in (-1, 1):
+            alive, a = np.arange(len(corners)), view
+            while len(alive) and 0 <= a + direction < n:
+                b = a + direction
+                xy, ok = _step(images[a], images[b], new[alive, a], s1_xy[a], s1_xy[b], masks[b], params, scale)
+                steps.append((a, b))
+                followed.append(len(alive))
+                kept.append(int(ok.sum()))
+                new[alive[ok], b] = xy[ok]
+                alive, a = alive[ok], b
+        positions = np.concatenate([positions, new])
+        seeds = np.concatenate([seeds, np.full(len(new), view)])
+    positions = _refine_to_seed(positions, seeds, images, params, scale)
+    seen = np.isfinite(positions[:, :, 0]).sum(axis=1)
+    positions = positions[seen >= 2]
+    lengths, counts = np.unique(seen[seen >= 2], return_counts=True)
+    return positions, TrackingReport(seeded, steps, followed, kept,
+                                     dict(zip(lengths.tolist(), counts.tolist())))
+
+
+# ---------------------------------------------------------------- shared S2 primitives
+def face_mask(shape: tuple, s1_xy: dict, margin: float) -> np.ndarray:
+    """(h, w) uint8 mask: the convex hull of a view's S1 points {label: (2,)} grown by
+    `margin` x its size (empty with fewer than three points)."""
+    xy = np.array(list(s1_xy.values()), float).reshape(-1, 2)
+    mask = np.zeros(shape, np.uint8)
+    if len(xy) < 3:
+        return mask
+    centre = xy.mean(axis=0)
+    grown = centre + (xy - centre) * (1.0 + 2.0 * margin)
+    hull = cv2.convexHull(np.round(grown).astype(np.int32))
+    return cv2.fillConvexPoly(mask, hull, 255)
+
+
+def harris_corners(grey: np.ndarray, mask: np.ndarray, params, scale: float) -> np.ndarray:
+    """(n, 2) float64 Harris corners inside `mask`, refined to sub-pixel by cv2.cornerSubPix.
+    params: any of the S2 parameter objects (max_corners, quality, min_distance_px,
+    block_px, harris_k)."""
+    found = cv2.goodFeaturesToTrack(grey.astype(np.float32), params.max_corners, params.quality,
+                                    params.min_distance_px * scale, mask=mask, blockSize=params.block_px,
+                                    useHarrisDetector=True, k=params.harris_k)
+    if found is None:
+        return np.zeros((0, 2))
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 20, 0.01)
+    refined = cv2.cornerSubPix(grey.astype(np.float32), found.astype(np.float32), (3, 3), (-1, -1), criteria)
+    return refined.reshape(-1, 2).astype(np.float64)
+
+
+def ncc_patches(grey: np.ndarray, xy: np.ndarray, patch: int) -> np.ndarray:
+    """(n, patch²) float32 zero-mean unit-norm patches around the rounded points (n, 2):
+    the dot product of two rows is their NCC."""
+    half = patch // 2
+    padded = np.pad(np.asarray(grey, np.float32), half, mode="reflect")
+    col, row = (np.rint(xy).astype(int) + half).T
+    offsets = np.arange(-half, half + 1)
+    rows = padded[row[:, None, None] + offsets[None, :, None], col[:, None, None] + offsets[None, None, :]]
+    flat = rows.reshape(len(xy), patch * patch)
+    flat = flat - flat.mean(axis=1, keepdims=True)
+    return flat / np.maximum(np.linalg.norm(flat, axis=1, keepdims=True), 1e-6)
+
+
+def consistent_disparity(xa: np.ndarray, xb: np.ndarray, params, scale: float) -> np.ndarray:
+    """(m,) bool: the displacement xb - xa is within disparity_px of the median
+    displacement of the point's `neighbours` nearest points (in the first view)."""
+    k = min(params.neighbours, len(xa) - 1)
+    if k < 2:
+        return np.zeros(len(xa), bool)
+    shift = xb - xa
+    neighbours = cKDTree(xa).query(xa, k + 1)[1][:, 1:]
+    median = np.median(shift[neighbours], axis=1)
+    return np.linalg.norm(shift - median, axis=1) <= params.disparity_px * scale
+
+
+def affine_prediction(s1_a: dict, s1_b: dict) -> np.ndarray | None:
+    """(2, 3) affine map from view a to view b, the least-squares fit to the S1 points both
+    hold, or None with fewer than three. (Every S1 point is a labelled click, so no robust
+    fit is needed; a least-median fit to nine points can fit five exactly and miss the
+    other four by a hundred pixels.)"""
+    shared = sorted(set(s1_a) & set(s1_b))
+    if len(shared) < 3:
+        return None
+    a = np.array([s1_a[k] for k in shared], float)
+    b = np.array([s1_b[k] for k in shared], float)
+    return np.linalg.lstsq(np.hstack([a, np.ones((len(a), 1))]), b, rcond=None)[0].T
+
+
+def epipolar_distance(F: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+    """(m,) distance (pixels) of each xb from the epipolar line F xa."""
+    lines = np.hstack([xa, np.ones((len(xa), 1))]) @ F.T
+    return np.abs(np.einsum("ij,ij->i", lines[:, :2], xb) + lines[:, 2]) / np.linalg.norm(lines[:, :2], axis=1)
+
+
+# ---------------------------------------------------------------- helpers
+def _prepared(grey: list, clahe: float) -> list:
+    """uint8 grey images, CLAHE-equalised when clahe > 0 (Lucas-Kanade takes 8-bit)."""
+    images = [np.clip(np.rint(g), 0, 255).astype(np.uint8) for g in grey]
+    if clahe > 0:
+        equaliser = cv2.createCLAHE(clipLimit=clahe, tileGridSize=(8, 8))
+        images = [equaliser.apply(g) for g in images]
+    return images
+
+
+def _step(image_a, image_b, xa, s1_a, s1_b, mask_b, params: TrackingParams, scale: float):
+    """Follow points xa (m, 2) from image a into image b: ((m, 2) positions, (m,) kept)."""
+    affine = affine_prediction(s1_a, s1_b)
+    if affine is None or len(xa) == 0:
+        return xa.copy(), np.zeros(len(xa), bool)
+    guess = xa @ affine[:, :2].T + affine[:, 2]
+    window = (_odd(params.window_px * scale),) * 2
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 0.005)
+    lk = dict(winSize=window, maxLevel=params.levels, criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    pa = xa.astype(np.float32).reshape(-1, 1, 2)
+    pb, found, _ = cv2.calcOpticalFlowPyrLK(image_a, image_b, pa, guess.astype(np.float32).reshape(-1, 1, 2), **lk)
+    back, found_back, _ = cv2.calcOpticalFlowPyrLK(image_b, image_a, pb, pa.copy(), **lk)
+    xb = pb.reshape(-1, 2).astype(np.float64)
+    h, w = mask_b.shape
+    ok = (found.ravel() == 1) & (found_back.ravel() == 1)
+    ok &= np.linalg.norm(back.reshape(-1, 2) - xa, axis=1) <= params.max_back_px
+    inside = (xb[:, 0] >= 0) & (xb[:, 0] <= w - 1) & (xb[:, 1] >= 0) & (xb[:, 1] <= h - 1)
+    ok &= inside
+    ok[inside] &= mask_b[np.rint(xb[inside, 1]).astype(int), np.rint(xb[inside, 0]).astype(int)] > 0
+    patch = _odd(params.patch_px * scale)
+    ok[ok] &= np.einsum("ij,ij->i", ncc_patches(image_a, xa[ok], patch),
+                        ncc_patches(image_b, xb[ok], patch)) >= params.min_ncc
+    ok[ok] &= _epipolar_inliers(xa[ok], xb[ok], s1_a, s1_b, params, scale)
+    ok[ok] &= consistent_disparity(xa[ok], xb[ok], params, scale)
+    return xb, ok
+
+
+def _epipolar_inliers(xa, xb, s1_a, s1_b, params: TrackingParams, scale: float) -> np.ndarray:
+    """(m,) bool: within band_px of the epipolar line of F fitted (MAGSAC) to S1 and the steps."""
+    shared = sorted(set(s1_a) & set(s1_b))
+    if len(xa) + len(shared) < 8:
+        return np.zeros(len(xa), bool)
+    a = np.vstack([np.array([s1_a[k] for k in shared], float).reshape(-1, 2), xa])
+    b = np.vstack([np.array([s1_b[k] for k in shared], float).reshape(-1, 2), xb])
+    F, _ = cv2.findFundamentalMat(a, b, cv2.USAC_MAGSAC, params.ransac_px * scale, 0.999, 10000)
+    if F is None or F.shape != (3, 3):
+        return np.zeros(len(xa), bool)
+    return epipolar_distance(F, xa, xb) <= params.band_px * scale
+
+
+def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: float) -> np.ndarray:
+    """Re-measure every sighting against its track's seed-view patch, warped by the local
+    affine map from the seed view (fitted to the neighbouring tracks' sightings), so that
+    steps do not add up their errors and foreshortening does not shift the match:
+    Gauss-Newton on the translation with gain and bias (Lucas-Kanade). A sighting that
+    moves more than max_refine_px or ends with NCC < min_ncc is dropped."""
+    out = positions.copy()
+    n_views = positions.shape[1]
+    half = _odd(params.window_px * scale) // 2
+    grid = np.stack(np.meshgrid(np.arange(-half, half + 1.0), np.arange(-half, half + 1.0)), -1).reshape(-1, 2)
+    weights = np.exp(-0.5 * (grid ** 2).sum(axis=1) / (params.weight_sigma * half) ** 2)
+    floats = [np.float32(g) for g in images]
+    gradients = [(cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8, cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8)
+                 for g in floats]
+    for s in range(n_views):
+        for u in range(n_views):
+            both = np.flatnonzero((seeds == s) & np.isfinite(positions[:, s, 0]) & np.isfinite(positions[:, u, 0]))
+            if u == s or len(both) == 0:
+                continue
+            pool = np.flatnonzero(np.isfinite(positions[:, s, 0]) & np.isfinite(positions[:, u, 0]))
+            A = _local_affine(positions[pool, s], positions[pool, u], positions[both, s], params.refine_neighbours)
+            template = _sample(floats[s], positions[both, s][:, None] + grid[None])
+            offsets = np.einsum("nij,kj->nki", A, grid)
+            xu = positions[both, u].copy()
+            for _ in range(6):
+                where = xu[:, None] + offsets
+                patch = _sample(floats[u], where)
+                gx, gy = _sample(gradients[u][0], where), _sample(gradients[u][1], where)
+                xu += _gauss_newton_shift(patch, gx, gy, template, weights)
+            ncc = _ncc(_sample(floats[u], xu[:, None] + offsets), template)
+            good = (np.linalg.norm(xu - positions[both, u], axis=1) <= params.max_refine_px * scale) & (ncc >= params.min_ncc)
+            out[both, u] = np.where(good[:, None], xu, np.nan)
+    return out
+
+
+def _local_affine(src, dst, at, k: int) -> np.ndarray:
+    """(m, 2, 2) linear part of the affine map src -> dst fitted to the k points of src
+    (n, 2) nearest each of `at` (m, 2); the identity where fewer than 3 are near."""
+    k = min(k, len(src))
+    if k < 3:
+        return np.broadcast_to(np.eye(2), (len(at), 2, 2)).copy()
+    idx = cKDTree(src).query(at, k)[1]
+    P, Q = src[idx], dst[idx]
+    P = P - P.mean(axis=1, keepdims=True)
+    Q = Q - Q.mean(axis=1, keepdims=True)
+    PtP = np.einsum("nki,nkj->nij", P, P) + 1e-6 * np.eye(2)
+    QtP = np.einsum("nki,nkj->nij", Q, P)
+    return QtP @ np.linalg.inv(PtP)
+
+
+def _sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Bilinear samples of `image` at (n, k, 2) positions: (n, k) float32."""
+    maps = np.ascontiguousarray(xy, np.float32)
+    rows = [cv2.remap(image, part[..., 0], part[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+            for part in np.array_split(maps, max(1, -(-len(maps) // 30000)))]
+    return np.concatenate(rows).reshape(xy.shape[:2])
+
+
+def _gauss_newton_shift(patch, gx, gy, template, weights) -> np.ndarray:
+    """(n, 2) translation that best maps `patch` (n, k) onto gain x `template` + bias,
+    one Gauss-Newton step on [dx, dy, gain, bias], pixels weighted by `weights` (k,)."""
+    J = np.stack([gx, gy, -template, -np.ones_like(template)], axis=-1)
+    r = patch - template
+    JtJ = np.einsum("nki,k,nkj->nij", J, weights, J) + 1e-6 * np.eye(4)
+    step = -np.linalg.solve(JtJ, np.einsum("nki,k,nk->ni", J, weights, r)[..., None])[..., 0]
+    return np.clip(step[:, :2], -1.0, 1.0)
+
+
+def _ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    a = a - a.mean(axis=1, keepdims=True)
+    b = b - b.mean(axis=1, keepdims=True)
+    return np.einsum("nk,nk->n", a, b) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-6)
+
+
+def _odd(size: float) -> int:
+    return max(3, int(round(size)) // 2 * 2 + 1)
