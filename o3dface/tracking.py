@@ -211,9 +211,9 @@ def _step(image_a, image_b, xa, s1_a, s1_b, mask_b, params: TrackingParams, scal
     if affine is None or len(xa) == 0:
         return xa.copy(), np.zeros(len(xa), bool)
     guess = xa @ affine[:, :2].T + affine[:, 2]
-    window = (_odd(params.window_px * scale),) * 2
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 0.005)
-    lk = dict(winSize=window, maxLevel=params.levels, criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    lk = dict(winSize=(_odd(params.window_px * scale),) * 2, maxLevel=params.levels, criteria=criteria,
+              flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     pa = xa.astype(np.float32).reshape(-1, 1, 2)
     pb, found, _ = cv2.calcOpticalFlowPyrLK(image_a, image_b, pa, guess.astype(np.float32).reshape(-1, 1, 2), **lk)
     back, found_back, _ = cv2.calcOpticalFlowPyrLK(image_b, image_a, pb, pa.copy(), **lk)
@@ -307,9 +307,9 @@ def _gauss_newton_shift(patch, gx, gy, template, weights) -> np.ndarray:
     """(n, 2) translation that best maps `patch` (n, k) onto gain x `template` + bias,
     one Gauss-Newton step on [dx, dy, gain, bias], pixels weighted by `weights` (k,)."""
     J = np.stack([gx, gy, -template, -np.ones_like(template)], axis=-1)
-    r = patch - template
-    JtJ = np.einsum("nki,k,nkj->nij", J, weights, J) + 1e-6 * np.eye(4)
-    step = -np.linalg.solve(JtJ, np.einsum("nki,k,nk->ni", J, weights, r)[..., None])[..., 0]
+    weighted = np.swapaxes(J * weights[:, None], 1, 2)
+    JtJ = weighted @ J + 1e-6 * np.eye(4)
+    step = -np.linalg.solve(JtJ, weighted @ (patch - template)[..., None])[..., 0]
     return np.clip(step[:, :2], -1.0, 1.0)
 
 

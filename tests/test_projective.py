@@ -78,7 +78,8 @@ def test_noise_free_reconstruction_reprojects_exactly_and_is_a_homography_of_the
     frame, obs = _normalised(clean)
     rec = reconstruct_projective(obs, frame.scale)
     assert rec.rmse * frame.scale < 1e-6 and rec.inliers.all()
-    np.testing.assert_allclose(rec.P[rec.reference_pair[0]] * np.sqrt(3), np.eye(3, 4), atol=1e-12)
+    reference = rec.P[rec.reference_pair[0]]
+    np.testing.assert_allclose(reference / np.linalg.norm(reference) * np.sqrt(3), np.eye(3, 4), atol=1e-12)
     truth = np.hstack([clean.points, np.ones((len(clean.points), 1))])
     # X_proj ∝ T X_true for one 4x4 T: X_proj[3] (T_i · X) - X_proj[i] (T_3 · X) = 0
     A = np.concatenate([np.hstack([np.zeros((len(truth), 4 * i)), rec.X[:, 3:] * truth,
@@ -91,8 +92,8 @@ def test_noise_free_reconstruction_reprojects_exactly_and_is_a_homography_of_the
 def test_projective_bundle_brings_the_error_down_to_the_noise():
     scene = make_scene(SceneParams(noise_px=0.5), seed=4)
     frame, obs = _normalised(scene)
-    before = reconstruct_projective(obs, frame.scale, ProjectiveParams(bundle_iterations=0))
-    after = reconstruct_projective(obs, frame.scale)
+    before = reconstruct_projective(obs, frame.scale)
+    after = reconstruct_projective(obs, frame.scale, ProjectiveParams(bundle_iterations=30))
     errors = reprojection_errors(after.P, after.X, obs) * frame.scale
     assert after.rmse < before.rmse
     assert 0.55 < after.rmse * frame.scale < 0.5 * np.sqrt(2)

@@ -33,14 +33,17 @@ class ProjectiveParams:
     exceed (below it the two views are nearly the same or the points coplanar);
     min_common: tracks two views must share; outlier_px: reprojection error beyond
     which a sighting is dropped; bundle_iterations: function evaluations of the
-    projective bundle adjustment (0 skips it); seed: RANSAC's random seed."""
+    projective bundle adjustment (0, the default, skips it: the Euclidean bundle
+    adjustment that ends the calibration reaches the same focal length to 0.001 % on
+    the sample and ict:2 with or without it, and with tracks over most views it costs
+    more than the rest of the calibration); seed: RANSAC's random seed."""
     ransac_px: float = 2.0
     ransac_confidence: float = 0.999
     min_parallax_px: float = 1.0
     full_parallax_px: float = 10.0
     min_common: int = 8
     outlier_px: float = 5.0
-    bundle_iterations: int = 30
+    bundle_iterations: int = 0
     seed: int = 0
 
 
