@@ -27,7 +27,11 @@ class CalibrationParams:
     between two views must exceed it (below, self-calibration is ill-posed);
     max_focal_std: largest accepted relative standard deviation of the focal length
     (Gauss-Newton estimate of the bundle adjustment); max_rmse_px: largest accepted
-    reprojection RMSE of the inliers."""
+    reprojection RMSE of the inliers. outlier_rounds: times the Euclidean bundle
+    adjustment is repeated without the sightings whose error exceeds outlier_sigmas x
+    the robust noise level (from the median error), and at least min_outlier_px: a
+    few wrong sightings a few pixels off, left in, shift the cameras against the points
+    (measured on the sample: the head 0.02 units out of place behind the cameras' arc)."""
     projective: ProjectiveParams = ProjectiveParams()
     selfcalib: SelfCalibParams = SelfCalibParams()
     bundle: BundleParams = BundleParams()
@@ -35,6 +39,9 @@ class CalibrationParams:
     min_rotation_deg: float = 5.0
     max_focal_std: float = 0.05
     max_rmse_px: float = 3.0
+    outlier_rounds: int = 2
+    outlier_sigmas: float = 4.0
+    min_outlier_px: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -95,9 +102,15 @@ def calibrate(observations: Observations, image_size: tuple[int, int], *,
         raise DegenerateInputError("observations", f"the views span only {max_rotation:.1f}° of "
                                    f"rotation (< {params.min_rotation_deg}°): too little to "
                                    "self-calibrate")
-    inliers = projective.inliers
+    inliers = projective.inliers.copy()
     result = bundle_adjust(metric.K, metric.R, metric.t, metric.points, obs.select(inliers),
                            reference, frame.scale, params.bundle)
+    for _ in range(params.outlier_rounds):
+        points = _drop_outliers(result, obs, inliers, params.outlier_sigmas, params.min_outlier_px)
+        if points is None:
+            break
+        result = bundle_adjust(result.K, result.R, result.t, points, obs.select(inliers),
+                               reference, frame.scale, params.bundle)
     timings["bundle"] = time.perf_counter() - clock
     _check_result(result, frame, params)
     report = CalibrationReport(
@@ -139,6 +152,22 @@ def _check_result(result, frame: ImageFrame, params: CalibrationParams) -> None:
         raise DegenerateInputError("observations", f"the focal length is undetermined (±"
                                    f"{100 * focal_std:.0f}% at 1σ > {100 * params.max_focal_std:.0f}%):"
                                    " too little rotation or too few points")
+
+
+def _drop_outliers(result, obs: Observations, inliers: np.ndarray, sigmas: float, floor_px: float):
+    """Mark the sightings of `result` beyond the outlier threshold as outliers in
+    `inliers` (in place); return the points to restart from (NaN for a track left with
+    fewer than two sightings), or None when none was dropped."""
+    used = np.flatnonzero(inliers)
+    used = used[np.isfinite(result.points[obs.track[used], 0])]
+    sigma = np.median(result.errors) / np.sqrt(2 * np.log(2))  # the median of a 2-D Gaussian's norm
+    bad = used[result.errors > max(sigmas * sigma, floor_px)]
+    if len(bad) == 0:
+        return None
+    inliers[bad] = False
+    points = result.points.copy()
+    points[np.bincount(obs.track[inliers], minlength=len(points)) < 2] = np.nan
+    return points
 
 
 def _point_errors(obs: Observations, result) -> np.ndarray:
