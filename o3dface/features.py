@@ -114,7 +114,7 @@ class MatchReport:
 class TrackParams:
     """s2: "track" (corners followed from view to view, `tracking`) or "match" (the
     paper's pairwise matching, `matches`). Measured on ict:2 (9 views, ±40°, 1024²,
-    0.5 px click noise): focal error 2.3 % with matching, 0.3 % with tracking."""
+    0.5 px click noise): focal error 2.3 % with matching, 0.2–0.3 % with tracking."""
     clicks: ClickParams = ClickParams()
     s2: str = "track"
     tracking: TrackingParams = TrackingParams()

@@ -40,10 +40,10 @@ OUTPUT_NAMES = ("head.obj", "head.mtl", "head_texture.png", "head.ply", "head.gl
 @dataclass(frozen=True)
 class ReconstructParams:
     """generic: "coarse", "dense" or a mesh path; max_point_error_px: S2 points whose
-    reprojection error exceeds it are left out of the deformation. The S2 corners are
-    sought in the S1 hull grown by 0.45 (up onto the forehead and out to the face's
-    sides) down to 3e-4 x the strongest response (low-texture skin): more points where
-    the deformation otherwise keeps the generic head's shape."""
+    reprojection error exceeds it are left out of the deformation. With S2 matched
+    (`features.s2 = "match"`), the corners are sought in the S1 hull grown by 0.45 (up
+    onto the forehead and out to the face's sides) down to 3e-4 x the strongest
+    response (low-texture skin); S2 tracking's own defaults reach further."""
     generic: str = "dense"
     features: TrackParams = field(default_factory=lambda: TrackParams(
         matches=MatchParams(margin=0.45, quality=0.0003)))

@@ -3,13 +3,18 @@ its matching is vague): Harris corners on the face, each followed into the next 
 by pyramidal Lucas-Kanade (OpenCV) from the affine prediction of S1, kept while the
 step is undone by tracking back (forward-backward check), the patches still correlate
 (NCC), the point lies in the epipolar band of F (MAGSAC on S1 and the steps) and its
-displacement agrees with its neighbours' (disparity consistency).
+displacement agrees with its neighbours' (disparity consistency). Then every sighting
+is measured again against the track's first (seed) view by an affine Lucas-Kanade fit
+in a Gaussian window, so that the steps' errors do not add up.
 
 Why: corners detected anew in every view and matched pairwise rarely chain across more
 than two views, and a focal length seen through two-view tracks is poorly determined.
 A followed corner stays one surface point from its first view to its last, so tracks
-span most views. Measured on `ict:2` (9 views, ±40°, 1024²): the focal length's standard
-deviation falls from 1.25 % with matched pairs to a few tenths of a percent.
+span most views. Measured on `ict:2` (9 views, ±40°, 1024², 0.5 px clicks): focal
+error 2.3 % (standard deviation 1.25 %) with matched pairs, 0.2–0.3 % with tracks.
+Against the true surface point (ray cast from the seed sighting, the sample), a
+sighting four views (40°) from its seed is off by 0.11 px (median) with no bias above
+0.02 px; followed without the re-measurement, 0.71 px with a 0.3–0.5 px drift.
 
 Also the corner, patch and consistency primitives that S2 matching (`features`) shares.
 Positions follow DESIGN.md (OpenCV pixels); distances are given for a 1024-pixel image
@@ -35,16 +40,21 @@ class TrackingParams:
     within `max_back_px`, the `patch_px` patches correlate with NCC >= `min_ncc`, the point
     is within `band_px` of its epipolar line (MAGSAC, `ransac_px`) and within
     `disparity_px` of the median displacement of its `neighbours` nearest points.
-    Re-measurement against the seed view: local affine map from `refine_neighbours`
-    tracks, a Gaussian window of `weight_sigma` x the half-window (the warp is affine only
-    near the centre: a wider window shifts the match on curved skin), at most
-    `max_refine_px` from the followed position. clahe: CLAHE clip limit (0 = off)."""
+    Re-measurement against the seed view: affine fit started from the local affine map of
+    `refine_neighbours` tracks, in a Gaussian window of `weight_sigma` x the half-window
+    (the warp is affine only near the centre: measured 40° from the seed, the mean shift
+    is 0.01 px at 0.25, 0.14 px at 0.5, 0.19 px at 0.7), at most `max_refine_px` from the
+    followed position. Corners down to 1e-4 of the strongest response and 4 px apart, in
+    the S1 hull grown by 0.6: more points on weak skin texture (forehead, cheeks), where
+    the deformation otherwise keeps the generic head's shape (the demo's face RMS against
+    the scan, aligned by the cameras: 0.0117 with 3e-4, 6 px, 0.45; 0.0057 with these).
+    clahe: CLAHE clip limit (0 = off)."""
     max_corners: int = 4000
-    quality: float = 3e-4
-    min_distance_px: float = 6.0
+    quality: float = 1e-4
+    min_distance_px: float = 4.0
     block_px: int = 5
     harris_k: float = 0.04
-    margin: float = 0.45
+    margin: float = 0.6
     window_px: int = 21
     levels: int = 3
     max_back_px: float = 0.3
@@ -55,7 +65,7 @@ class TrackingParams:
     neighbours: int = 8
     disparity_px: float = 3.0
     refine_neighbours: int = 12
-    weight_sigma: float = 0.35
+    weight_sigma: float = 0.25
     max_refine_px: float = 2.0
     clahe: float = 2.0
 
@@ -86,20 +96,22 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
 
     grey: per view (h, w) float32 grey image; s1_xy: per view {label: (2,) pixels} of the
     S1 points. Returns positions (n_tracks, n_views, 2) float64 pixels, NaN where a track
-    is not seen, every track seen in two views or more, and the report. Views are seeded
+    is not seen, every track seen in two views or more, strongest corner first (its Harris
+    response relative to its view's strongest), and the report. Views are seeded
     from the middle outwards: each seeds the corners not already near a track's sighting
     there and follows them towards both ends of the turn."""
     params.check()
     images = _prepared(grey, params.clahe)
     masks = [face_mask(g.shape, xy, params.margin) for g, xy in zip(grey, s1_xy)]
     n = len(images)
-    positions, seeds = np.full((0, n, 2), np.nan), np.zeros(0, np.int64)
+    positions, seeds, strength = np.full((0, n, 2), np.nan), np.zeros(0, np.int64), np.zeros(0)
     seeded, steps, followed, kept = [], [], [], []
     for view in sorted(range(n), key=lambda v: (abs(v - (n - 1) / 2), v)):
         corners = harris_corners(images[view], masks[view], params, scale)
         held = positions[:, view][np.isfinite(positions[:, view, 0])]
         if len(held) and len(corners):
             corners = corners[cKDTree(held).query(corners)[0] >= params.min_distance_px * scale]
+        strength = np.concatenate([strength, _relative_response(images[view], corners, params)])
         new = np.full((len(corners), n, 2), np.nan)
         new[:, view] = corners
         seeded.append(len(corners))
@@ -117,7 +129,7 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
         seeds = np.concatenate([seeds, np.full(len(new), view)])
     positions = _refine_to_seed(positions, seeds, images, params, scale)
     seen = np.isfinite(positions[:, :, 0]).sum(axis=1)
-    positions = positions[seen >= 2]
+    positions = positions[np.argsort(-np.where(seen >= 2, strength, -np.inf), kind="stable")[:int((seen >= 2).sum())]]
     lengths, counts = np.unique(seen[seen >= 2], return_counts=True)
     return positions, TrackingReport(seeded, steps, followed, kept,
                                      dict(zip(lengths.tolist(), counts.tolist())))
@@ -196,6 +208,14 @@ def epipolar_distance(F: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarr
 
 
 # ---------------------------------------------------------------- helpers
+def _relative_response(image: np.ndarray, corners: np.ndarray, params: TrackingParams) -> np.ndarray:
+    """(n,) Harris response at the corners over the strongest in the image: the measure
+    `quality` thresholds, comparable between views."""
+    response = cv2.cornerHarris(np.float32(image), params.block_px, 3, params.harris_k)
+    col, row = np.rint(corners).astype(int).T
+    return response[row, col] / max(float(response.max()), 1e-12)
+
+
 def _prepared(grey: list, clahe: float) -> list:
     """uint8 grey images, CLAHE-equalised when clahe > 0 (Lucas-Kanade takes 8-bit)."""
     images = [np.clip(np.rint(g), 0, 255).astype(np.uint8) for g in grey]
@@ -246,10 +266,10 @@ def _epipolar_inliers(xa, xb, s1_a, s1_b, params: TrackingParams, scale: float) 
 
 
 def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: float) -> np.ndarray:
-    """Re-measure every sighting against its track's seed-view patch, warped by the local
-    affine map from the seed view (fitted to the neighbouring tracks' sightings), so that
-    steps do not add up their errors and foreshortening does not shift the match:
-    Gauss-Newton on the translation with gain and bias (Lucas-Kanade). A sighting that
+    """Re-measure every sighting against its track's seed-view patch, so that steps do not
+    add up their errors and foreshortening does not shift the match: Gauss-Newton on an
+    affine warp with gain and bias (Lucas-Kanade), started from the local affine map of
+    the neighbouring tracks' sightings. A sighting that
     moves more than max_refine_px or ends with NCC < min_ncc is dropped."""
     out = positions.copy()
     n_views = positions.shape[1]
@@ -267,14 +287,15 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
             pool = np.flatnonzero(np.isfinite(positions[:, s, 0]) & np.isfinite(positions[:, u, 0]))
             A = _local_affine(positions[pool, s], positions[pool, u], positions[both, s], params.refine_neighbours)
             template = _sample(floats[s], positions[both, s][:, None] + grid[None])
-            offsets = np.einsum("nij,kj->nki", A, grid)
             xu = positions[both, u].copy()
-            for _ in range(6):
-                where = xu[:, None] + offsets
+            for _ in range(8):
+                where = xu[:, None] + np.einsum("nij,kj->nki", A, grid)
                 patch = _sample(floats[u], where)
                 gx, gy = _sample(gradients[u][0], where), _sample(gradients[u][1], where)
-                xu += _gauss_newton_shift(patch, gx, gy, template, weights)
-            ncc = _ncc(_sample(floats[u], xu[:, None] + offsets), template)
+                shift, dA = _gauss_newton_step(patch, gx, gy, template, weights, grid)
+                xu += shift
+                A += dA
+            ncc = _ncc(_sample(floats[u], xu[:, None] + np.einsum("nij,kj->nki", A, grid)), template)
             good = (np.linalg.norm(xu - positions[both, u], axis=1) <= params.max_refine_px * scale) & (ncc >= params.min_ncc)
             out[both, u] = np.where(good[:, None], xu, np.nan)
     return out
@@ -303,14 +324,16 @@ def _sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return np.concatenate(rows).reshape(xy.shape[:2])
 
 
-def _gauss_newton_shift(patch, gx, gy, template, weights) -> np.ndarray:
-    """(n, 2) translation that best maps `patch` (n, k) onto gain x `template` + bias,
-    one Gauss-Newton step on [dx, dy, gain, bias], pixels weighted by `weights` (k,)."""
-    J = np.stack([gx, gy, -template, -np.ones_like(template)], axis=-1)
+def _gauss_newton_step(patch, gx, gy, template, weights, grid):
+    """One Gauss-Newton step of the affine Lucas-Kanade fit of `patch` (n, k), sampled
+    at x + A o for the offsets `grid` (k, 2), to gain x `template` + bias, pixels weighted
+    by `weights` (k,): ((n, 2) shift of x, (n, 2, 2) change of A)."""
+    ox, oy = grid[:, 0], grid[:, 1]
+    J = np.stack([gx, gy, gx * ox, gx * oy, gy * ox, gy * oy, -template, -np.ones_like(template)], axis=-1)
     weighted = np.swapaxes(J * weights[:, None], 1, 2)
-    JtJ = weighted @ J + 1e-6 * np.eye(4)
+    JtJ = weighted @ J + 1e-3 * np.diag([0, 0, 1, 1, 1, 1, 0, 0]) * np.trace(weighted @ J, axis1=1, axis2=2)[:, None, None] / 8 + 1e-6 * np.eye(8)
     step = -np.linalg.solve(JtJ, weighted @ (patch - template)[..., None])[..., 0]
-    return np.clip(step[:, :2], -1.0, 1.0)
+    return np.clip(step[:, :2], -1.0, 1.0), np.clip(step[:, 2:6], -0.05, 0.05).reshape(-1, 2, 2)
 
 
 def _ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import DegenerateInputError, InputError
 from .bundle import BundleParams, bundle_adjust
 from .observations import ImageFrame, Observations
-from .projective import ProjectiveParams, reconstruct_projective
+from .projective import ProjectiveParams, reconstruct_projective, reprojection_errors, triangulate_robust
 from .selfcalib import SelfCalibParams, self_calibrate
 
 
@@ -31,7 +31,13 @@ class CalibrationParams:
     adjustment is repeated without the sightings whose error exceeds outlier_sigmas x
     the robust noise level (from the median error), and at least min_outlier_px: a
     few wrong sightings a few pixels off, left in, shift the cameras against the points
-    (measured on the sample: the head 0.02 units out of place behind the cameras' arc)."""
+    (measured on the sample: the head 0.02 units out of place behind the cameras' arc).
+    max_tracks: the calibration uses the first tracks, up to this many (number them in
+    the order you trust them: `features.Tracks` puts S1 first, then S2 strongest corner
+    first); the others are triangulated with its cameras afterwards. Weak corners add
+    coverage for the deformation but bias the focal length (measured on the sample: +0.6 %
+    with corners down to 1e-4 of the strongest response, +0.1 % down to 3e-4), and the
+    bundle adjustments' cost grows with the tracks."""
     projective: ProjectiveParams = ProjectiveParams()
     selfcalib: SelfCalibParams = SelfCalibParams()
     bundle: BundleParams = BundleParams()
@@ -40,6 +46,7 @@ class CalibrationParams:
     max_focal_std: float = 0.05
     max_rmse_px: float = 3.0
     outlier_rounds: int = 2
+    max_tracks: int = 1500
     outlier_sigmas: float = 4.0
     min_outlier_px: float = 0.5
 
@@ -90,7 +97,10 @@ def calibrate(observations: Observations, image_size: tuple[int, int], *,
     timings, clock = {}, time.perf_counter()
     frame = ImageFrame.of(image_size)
     _check_counts(observations, params)
-    obs = observations.with_xy(frame.normalise(observations.xy))
+    every = observations.with_xy(frame.normalise(observations.xy))
+    core = _first_tracks(every, params.max_tracks)
+    on_core = core[every.track]
+    obs = Observations(every.view[on_core], (np.cumsum(core) - 1)[every.track[on_core]], every.xy[on_core])
     projective = reconstruct_projective(obs, frame.scale, params.projective)
     timings["projective"], clock = time.perf_counter() - clock, time.perf_counter()
     reference = projective.reference_pair[0]
@@ -106,20 +116,24 @@ def calibrate(observations: Observations, image_size: tuple[int, int], *,
     result = bundle_adjust(metric.K, metric.R, metric.t, metric.points, obs.select(inliers),
                            reference, frame.scale, params.bundle)
     for _ in range(params.outlier_rounds):
-        points = _drop_outliers(result, obs, inliers, params.outlier_sigmas, params.min_outlier_px)
+        points = _drop_outliers(result, obs, inliers, _outlier_threshold(result.errors, params))
         if points is None:
             break
         result = bundle_adjust(result.K, result.R, result.t, points, obs.select(inliers),
                                reference, frame.scale, params.bundle)
-    timings["bundle"] = time.perf_counter() - clock
+    timings["bundle"], clock = time.perf_counter() - clock, time.perf_counter()
     _check_result(result, frame, params)
+    points, all_inliers, errors = _all_points(result, every, core, on_core, inliers,
+                                              _outlier_threshold(result.errors, params) / frame.scale)
+    timings["triangulation"] = time.perf_counter() - clock
     report = CalibrationReport(
-        observations.n_views, observations.n_tracks, int(np.isfinite(result.points[:, 0]).sum()),
-        len(obs.view), int(inliers.sum()), projective.reference_pair, projective.rmse * frame.scale,
+        observations.n_views, observations.n_tracks, int(np.isfinite(points[:, 0]).sum()),
+        len(every.view), int(all_inliers.sum()), projective.reference_pair, projective.rmse * frame.scale,
         metric.residual, metric.singular_values / metric.singular_values[0],
         metric.K[0, 0] * frame.scale, result.intrinsic_std_px, max_rotation, timings)
-    return Calibration(frame.matrix @ result.K, result.R, result.t, result.points,
-                       _point_errors(obs.select(inliers), result), inliers, result.rmse, report)
+    return Calibration(frame.matrix @ result.K, result.R, result.t, points,
+                       _point_errors(every.track[all_inliers], errors[all_inliers] * frame.scale, len(points)),
+                       all_inliers, result.rmse, report)
 
 
 def max_relative_rotation_deg(R: np.ndarray) -> float:
@@ -154,14 +168,25 @@ def _check_result(result, frame: ImageFrame, params: CalibrationParams) -> None:
                                    " too little rotation or too few points")
 
 
-def _drop_outliers(result, obs: Observations, inliers: np.ndarray, sigmas: float, floor_px: float):
-    """Mark the sightings of `result` beyond the outlier threshold as outliers in
-    `inliers` (in place); return the points to restart from (NaN for a track left with
-    fewer than two sightings), or None when none was dropped."""
+def _first_tracks(obs: Observations, limit: int) -> np.ndarray:
+    """(n_tracks,) bool: the first `limit` tracks seen in two views or more."""
+    seen = obs.counts() >= 2
+    return seen & (np.cumsum(seen) <= limit)
+
+
+def _outlier_threshold(errors_px: np.ndarray, params: CalibrationParams) -> float:
+    """Pixels: outlier_sigmas x the noise level σ estimated from the median error (the
+    median of a 2-D Gaussian's norm is σ √(2 ln 2)), and at least min_outlier_px."""
+    sigma = np.median(errors_px) / np.sqrt(2 * np.log(2))
+    return max(params.outlier_sigmas * sigma, params.min_outlier_px)
+
+
+def _drop_outliers(result, obs: Observations, inliers: np.ndarray, threshold_px: float):
+    """Mark the sightings of `result` whose error exceeds `threshold_px` as outliers in `inliers` (in place); return the points to restart from (NaN for a
+    track left with fewer than two sightings), or None when none was dropped."""
     used = np.flatnonzero(inliers)
     used = used[np.isfinite(result.points[obs.track[used], 0])]
-    sigma = np.median(result.errors) / np.sqrt(2 * np.log(2))  # the median of a 2-D Gaussian's norm
-    bad = used[result.errors > max(sigmas * sigma, floor_px)]
+    bad = used[result.errors > threshold_px]
     if len(bad) == 0:
         return None
     inliers[bad] = False
@@ -170,11 +195,33 @@ def _drop_outliers(result, obs: Observations, inliers: np.ndarray, sigmas: float
     return points
 
 
-def _point_errors(obs: Observations, result) -> np.ndarray:
-    """(m,) RMS reprojection error per track (pixels), NaN where none."""
-    known = np.isfinite(result.points[obs.track, 0])
-    m = len(result.points)
-    sums = np.bincount(obs.track[known], weights=result.errors**2, minlength=m)
-    counts = np.bincount(obs.track[known], minlength=m)
+def _all_points(result, every: Observations, core, on_core, core_inliers, threshold: float):
+    """Every track's point: the bundle adjustment's for the core tracks, a robust linear
+    triangulation with its cameras for the rest (sightings beyond `threshold`, normalised,
+    dropped; points behind a camera left out). Returns points (n_tracks, 3) (NaN where
+    none), inliers (k,) and reprojection errors (k,) normalised, per sighting of `every`."""
+    P = result.K @ np.concatenate([result.R, result.t[:, :, None]], axis=2)
+    rest = every.select(~on_core)
+    points = np.full((every.n_tracks, 3), np.nan)
+    rest_inliers = np.zeros(len(rest.view), bool)
+    if len(rest.view):
+        X, rest_inliers = triangulate_robust(P, rest, threshold)
+        points[:len(X)] = X[:, :3] / X[:, 3:]
+        depth = np.einsum("kj,kj->k", P[rest.view, 2, :3], points[rest.track]) + P[rest.view, 2, 3]
+        points[np.unique(rest.track[rest_inliers & ~(depth > 0)])] = np.nan
+    points[core] = result.points
+    inliers = np.zeros(len(every.view), bool)
+    inliers[np.flatnonzero(on_core)] = core_inliers
+    inliers[np.flatnonzero(~on_core)] = rest_inliers
+    inliers &= np.isfinite(points[every.track, 0])
+    homogeneous = np.hstack([points, np.ones((len(points), 1))])
+    return points, inliers, reprojection_errors(P, homogeneous, every)
+
+
+def _point_errors(track: np.ndarray, errors_px: np.ndarray, n_tracks: int) -> np.ndarray:
+    """(n_tracks,) RMS reprojection error per track (pixels) over its sightings `track`
+    (k,) with errors (k,), NaN where none."""
+    sums = np.bincount(track, weights=errors_px**2, minlength=n_tracks)
+    counts = np.bincount(track, minlength=n_tracks)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.sqrt(sums / counts)
