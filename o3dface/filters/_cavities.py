@@ -72,7 +72,7 @@ class Cavities:
                 return
             counts = (self.tail - self.head)[live]
             act = np.repeat(live, counts)
-            slot = self.queue[act, self.head[act] + _ranks(counts)]
+            slot = self.queue[act, self.head[act] + positions_in_runs(counts)]
             self.head[live] = self.tail[live]
             tries = self._across(act, slot, p)
             flat_c = _flatten(self.work.vertices[tries[:, 4]], p[tries[:, 0]], self.frame[tries[:, 0]])
@@ -84,7 +84,7 @@ class Cavities:
             first = np.ones(len(keys), bool)
             first[order[1:][keys[order][1:] == keys[order][:-1]]] = False
             tries, flat_c = tries[first], flat_c[first]
-            rank = _ranks_in_runs(tries[:, 0])
+            rank = _positions_among_equal(tries[:, 0])
             ok = rank < most - self.size[tries[:, 0]]
             self._join(tries[ok], flat_c[ok], rank[ok])
 
@@ -137,10 +137,10 @@ class Cavities:
         ok &= (sine > self.params.min_sine * np.sqrt(_dots(du, du) * _dots(dw, dw))).all(axis=0)
         tried = np.flatnonzero(ok)
         rows = act[tried]
-        column = self.size[rows] + _ranks_in_runs(rows)
+        column = self.size[rows] + _positions_among_equal(rows)
         self.members[rows, column] = g[tried]
         pair = np.repeat(tried, column)
-        corners = work.corners(self.members[act[pair], _ranks(column)])
+        corners = work.corners(self.members[act[pair], positions_in_runs(column)])
         self.members[rows, column] = -1
         pierced = segments_pierce(t[pair], vc[pair], corners[:, 0], corners[:, 1], corners[:, 2])
         ok[pair[pierced]] = False
@@ -200,12 +200,12 @@ class Cavities:
                      base[rows] + after, tuple(x[keep] for x in fans))
 
 
-def _ranks(counts: np.ndarray) -> np.ndarray:
+def positions_in_runs(counts: np.ndarray) -> np.ndarray:
     """0, 1, .., counts[0] - 1, 0, 1, .., counts[1] - 1, ...: positions within runs."""
     return np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
 
 
-def _ranks_in_runs(rows: np.ndarray) -> np.ndarray:
+def _positions_among_equal(rows: np.ndarray) -> np.ndarray:
     """(m,) each entry's position among the equal entries before it in sorted `rows`."""
     index = np.arange(len(rows))
     first = np.ones(len(rows), bool)

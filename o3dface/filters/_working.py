@@ -112,7 +112,7 @@ class WorkingMesh:
         return squared_distances_to_triangles(points, corners[:, 0], corners[:, 1], corners[:, 2])
 
     def vertex_fans(self, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The live triangles around each of the distinct vertex ids `vertices` (k,): pairs of
+        """The live triangles around each of the vertex ids `vertices` (k,): pairs of
         (index into `vertices`, triangle id), walked over edge-neighbours from the
         vertex's `vertex_triangle` one way round, and the other way where a border stops
         the walk, so the cost follows the fans' sizes, not the mesh's."""

@@ -41,7 +41,7 @@ import open3d as o3d
 
 from ..errors import InputError
 from ..raycasting import raycasting_scene
-from ._cavities import Cavities
+from ._cavities import Cavities, positions_in_runs
 from ._working import WorkingMesh
 from .quality import QualityReport, make_mesh, measure, mesh_arrays
 from .springs import SpringParams, move_locally, unique_edges
@@ -213,20 +213,19 @@ def _insert_batch(work: WorkingMesh, t: np.ndarray, triangles: np.ndarray, radiu
     ratio_bound = np.maximum(params.max_radius_edge_ratio, cavities.max_ratio())
     curved = ~cavities.blocked & (cavities.max_fan(fans[2]) > ratio_bound)
     inserts = ~cavities.blocked & ~curved
-    merged, first = np.unique(nearest[merge], return_index=True)
-    fan_owner, fan = work.vertex_fans(merged)
-    writer = np.concatenate([merge[first][fan_owner], grow[cavities.rows[inserts[cavities.rows]]]])
+    fan_owner, fan = work.vertex_fans(nearest[merge])  # a merge writes its vertex's fan
+    writer = np.concatenate([merge[fan_owner], grow[cavities.rows[inserts[cavities.rows]]]])
     written = np.concatenate([fan, cavities.facets[inserts[cavities.rows]]])
     reader = np.concatenate([np.arange(len(t)), writer, grow[cavities.rows], grow[cavities.rows_across]])
     read = np.concatenate([f0, written, cavities.facets, cavities.across])
-    resolved = ~_read_after_write(reader, read, writer, written, len(t))
+    resolved = _first_independent(reader, read, writer, written, len(t))
     counts["rejected_fixed"] += int(np.count_nonzero(resolved & close & pinned[nearest]))
     counts["rejected_visibility"] += int(np.count_nonzero(resolved[grow] & cavities.blocked))
     counts["rejected_curvature"] += int(np.count_nonzero(resolved[grow] & curved))
-    move = merge[resolved[merge]]  # each the first of the round to merge with its vertex
+    move = merge[resolved[merge]]  # distinct vertices: a later merge reads the fan
     if len(move):
         work.move_vertices(nearest[move], 0.5 * (work.vertices[nearest[move]] + t[move]),
-                           fan[resolved[merge[first]][fan_owner]])
+                           fan[resolved[merge][fan_owner]])
         counts["moved"] += len(move)
     chosen = inserts & resolved[grow]
     if chosen.any():
@@ -237,16 +236,25 @@ def _insert_batch(work: WorkingMesh, t: np.ndarray, triangles: np.ndarray, radiu
     return resolved, f0
 
 
-def _read_after_write(reader, read, writer, written, n: int) -> np.ndarray:
-    """(n,) which points read a triangle (`read`, -1 for none) that a point before them
-    writes: pairs (point, triangle id) of reads and writes."""
-    stale = np.zeros(n, bool)
-    if not len(written):
-        return stale
-    order = np.lexsort((writer, written))
-    triangle, first = np.unique(written[order], return_index=True)
-    first_writer = writer[order][first]
-    at = np.minimum(np.searchsorted(triangle, read), len(triangle) - 1)
-    hit = (read >= 0) & (triangle[at] == read)
-    stale[reader[hit][first_writer[at[hit]] < reader[hit]]] = True
-    return stale
+def _first_independent(reader, read, writer, written, n: int) -> np.ndarray:
+    """(n,) which points resolve in the round: those that read no triangle that a point
+    before them writes and resolves (the outcome of inserting the resolved points one by
+    one in window order). Reads and writes are pairs (point, triangle id, -1 for none).
+    Decided a wave at a time: a point whose earlier writers are all decided resolves
+    unless one of them resolved; the first undecided point is decided every wave."""
+    order = np.argsort(written, kind="stable")
+    triangles, writers = written[order], writer[order]
+    low, high = np.searchsorted(triangles, read), np.searchsorted(triangles, read, "right")
+    count = high - low
+    later, earlier = np.repeat(reader, count), writers[np.repeat(low, count) + positions_in_runs(count)]
+    keep = earlier < later
+    later, earlier = later[keep], earlier[keep]
+    state = np.zeros(n, np.int8)  # 0 undecided, 1 resolves, 2 waits
+    while (state == 0).any():
+        before = state[earlier]
+        blocked = np.bincount(later[before == 1], minlength=n) > 0
+        waiting = np.bincount(later[before == 0], minlength=n) > 0
+        undecided = state == 0
+        state[undecided & blocked] = 2
+        state[undecided & ~blocked & ~waiting] = 1
+    return state == 1
