@@ -196,8 +196,10 @@ class Cavities:
         removed = chosen[self.rows]
         facets, rows_removed = self.facets[removed], self.rows[removed]
         first_corner = self.loop[rows_removed] == work.triangles[facets, 0, None]
-        work.replace(facets, base[rows_removed] + np.argmax(first_corner, axis=1), triangles, outer,
-                     base[rows] + after, tuple(x[keep] for x in fans))
+        successor = base[rows_removed] + np.argmax(first_corner, axis=1)
+        order = np.argsort(facets)  # better: the new facet on an edge of the removed one
+        successor[order[np.searchsorted(facets[order], self.edge_facet[rows, slots])]] = base[rows] + slots
+        work.replace(facets, successor, triangles, outer, base[rows] + after, tuple(x[keep] for x in fans))
 
 
 def positions_in_runs(counts: np.ndarray) -> np.ndarray:

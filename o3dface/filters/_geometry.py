@@ -22,20 +22,23 @@ def closest_points_on_triangles(point: np.ndarray, a: np.ndarray, b: np.ndarray,
     """(m, 3) closest point to `point` ((3,) or (m, 3)) on each triangle (a, b, c), each
     (m, 3): the projection onto the plane when it falls inside, else the closest point of
     the edges."""
-    alpha, beta, _ = _closest_coordinates(point, a, b, c)
+    alpha, beta, _, _ = _closest_coordinates(point, a, b, c)
     return a + alpha[:, None] * (b - a) + beta[:, None] * (c - a)
 
 
 def squared_distances_to_triangles(point: np.ndarray, a: np.ndarray, b: np.ndarray,
-                                   c: np.ndarray) -> np.ndarray:
-    """(m,) squared distance from `point` ((3,) or (m, 3)) to each triangle (a, b, c)."""
-    return _closest_coordinates(point, a, b, c)[2]
+                                   c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(m,) squared distance from `point` ((3,) or (m, 3)) to each triangle (a, b, c), and
+    (m,) whether the point projects into the triangle (its closest point is interior)."""
+    _, _, distance, inside = _closest_coordinates(point, a, b, c)
+    return distance, inside
 
 
-def _closest_coordinates(point, a, b, c) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The closest point a + alpha (b - a) + beta (c - a) on each triangle and its squared
-    distance, (m,) each, from six dot products a triangle: the barycentric projection
-    when it falls inside, else the nearest of the three edges' clamped projections."""
+def _closest_coordinates(point, a, b, c) -> tuple[np.ndarray, ...]:
+    """The closest point a + alpha (b - a) + beta (c - a) on each triangle, its squared
+    distance and whether it is the projection, (m,) each, from six dot products a
+    triangle: the barycentric projection when it falls inside, else the nearest of the
+    three edges' clamped projections."""
     u, v, w = b - a, c - a, point - a
     uu, uv, vv = _dots(u, u), _dots(u, v), _dots(v, v)
     wu, wv, ww = _dots(w, u), _dots(w, v), _dots(w, w)
@@ -58,7 +61,7 @@ def _closest_coordinates(point, a, b, c) -> tuple[np.ndarray, np.ndarray, np.nda
     on_bc = d_bc < edge
     edge_alpha, edge_beta = np.where(on_bc, 1 - s_bc, edge_alpha), np.where(on_bc, s_bc, edge_beta)
     distance = np.where(inside, plane, np.maximum(np.minimum(edge, d_bc), 0.0))
-    return np.where(inside, alpha, edge_alpha), np.where(inside, beta, edge_beta), distance
+    return np.where(inside, alpha, edge_alpha), np.where(inside, beta, edge_beta), distance, inside
 
 
 def _dots(x: np.ndarray, y: np.ndarray) -> np.ndarray:

@@ -81,7 +81,8 @@ class WorkingMesh:
         triangle while it is live, else the live triangle nearest the point, reached from a
         triangle that replaced it by steps to the nearest of the triangles within two
         edge-neighbours (two, so that a step can pass a vertex all of whose triangles are
-        equally near) while that brings it nearer; and the (n, 3) closest points on them."""
+        equally near) while that brings it nearer and until the point projects into the
+        triangle; and the (n, 3) closest points on them."""
         found = triangles.copy()
         moved = np.flatnonzero(~self.alive[found])
         while True:
@@ -89,25 +90,27 @@ class WorkingMesh:
             if not dead.any():
                 break
             found[dead] = self.successor[found[dead]]
-        gap2 = self._distances(points[moved], found[moved])
+        gap2, inside = self._distances(points[moved], found[moved])
+        moved, gap2 = moved[~inside], gap2[~inside]
         while len(moved):
             start = found[moved, None]
             ring = self.neighbours[found[moved]]
             second = np.where(np.repeat(ring < 0, 3, axis=1), -1, self.neighbours[ring].reshape(-1, 9))
             options = np.concatenate([ring, second], axis=1)
-            valid = (options >= 0) & (options != start)
-            row, column = np.nonzero(valid)
-            near2 = np.full(options.shape, np.inf)
-            near2[row, column] = self._distances(points[moved[row]], options[row, column])
+            row, column = np.nonzero((options >= 0) & (options != start))
+            near2, into = np.full(options.shape, np.inf), np.zeros(options.shape, bool)
+            near2[row, column], into[row, column] = self._distances(points[moved[row]], options[row, column])
             best = np.argmin(near2, axis=1)
-            best2 = near2[np.arange(len(moved)), best]
+            rows = np.arange(len(moved))
+            best2 = near2[rows, best]
             closer = best2 < gap2
             found[moved[closer]] = options[closer, best[closer]]
-            moved, gap2 = moved[closer], best2[closer]
+            going = closer & ~into[rows, best]
+            moved, gap2 = moved[going], best2[going]
         corners = self.corners(found)
         return found, closest_points_on_triangles(points, corners[:, 0], corners[:, 1], corners[:, 2])
 
-    def _distances(self, points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    def _distances(self, points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         corners = self.corners(triangles)
         return squared_distances_to_triangles(points, corners[:, 0], corners[:, 1], corners[:, 2])
 
