@@ -266,8 +266,7 @@ def closest_rotations(cov: np.ndarray) -> np.ndarray:
         if not len(rows):
             break
         y = x[rows]
-        cofactor = np.stack([cross(y[:, 1], y[:, 2]), cross(y[:, 2], y[:, 0]),
-                             cross(y[:, 0], y[:, 1])], axis=1)
+        cofactor = cross(y[:, [1, 2, 0]], y[:, [2, 0, 1]])  # rows: det(y) y^-T
         det = np.einsum("ni,ni->n", y[:, 0], cofactor[:, 0])
         gain = np.sqrt(np.linalg.norm(cofactor.reshape(-1, 9), axis=1)
                        / (np.abs(det) * np.linalg.norm(y.reshape(-1, 9), axis=1)))
