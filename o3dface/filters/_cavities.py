@@ -29,8 +29,10 @@ class Cavities:
     vertex's offset from p in the tangent plane, on the axes `frame` (g, 2, 3). `blocked`
     (g,): (modified) a fan facet still folds against the normal at p or the fan winds
     more than once around p.
-    `rows` / `facets` / `across`: each cavity facet's cavity row, id and edge-neighbours
-    (three entries a facet)."""
+    `rows` / `facets`: each cavity facet's cavity row and id; `fan_rows` / `fan_slots` /
+    `outer`: each boundary edge's cavity row, loop slot and the facet beyond it (-1 at
+    a border). A cavity's outcome depends on its facets and the facets beyond its
+    boundary only (a tried facet that did not join lies beyond the boundary)."""
 
     def __init__(self, work: WorkingMesh, t: np.ndarray, p: np.ndarray, f0: np.ndarray, params):
         g, most = len(t), params.max_cavity
@@ -150,9 +152,9 @@ class Cavities:
         """The facets' rows and neighbours, and (modified) which fans still fold."""
         self.rows, column = np.nonzero(self.members >= 0)
         self.facets = self.members[self.rows, column]
-        self.across = self.work.neighbours[self.facets].ravel()
-        self.rows_across = np.repeat(self.rows, 3)
         self.fan_rows, self.fan_slots = np.nonzero(self.loop >= 0)
+        self.outer = self.work.neighbours[self.edge_facet[self.fan_rows, self.fan_slots],
+                                          self.edge_corner[self.fan_rows, self.fan_slots]]
         if not self.params.modified:
             self.blocked = np.zeros(len(self.t), bool)
             return
@@ -192,14 +194,14 @@ class Cavities:
         base[first_rows] = first
         after = self.after[rows, slots]
         triangles = np.stack([self.loop[rows, slots], self.loop[rows, after], apex[rows]], axis=1)
-        outer = work.neighbours[self.edge_facet[rows, slots], self.edge_corner[rows, slots]]
         removed = chosen[self.rows]
         facets, rows_removed = self.facets[removed], self.rows[removed]
         first_corner = self.loop[rows_removed] == work.triangles[facets, 0, None]
         successor = base[rows_removed] + np.argmax(first_corner, axis=1)
         order = np.argsort(facets)  # better: the new facet on an edge of the removed one
         successor[order[np.searchsorted(facets[order], self.edge_facet[rows, slots])]] = base[rows] + slots
-        work.replace(facets, successor, triangles, outer, base[rows] + after, tuple(x[keep] for x in fans))
+        work.replace(facets, successor, triangles, self.outer[keep], base[rows] + after,
+                     tuple(x[keep] for x in fans))
 
 
 def positions_in_runs(counts: np.ndarray) -> np.ndarray:

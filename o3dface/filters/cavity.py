@@ -216,8 +216,9 @@ def _insert_batch(work: WorkingMesh, t: np.ndarray, triangles: np.ndarray, radiu
     fan_owner, fan = work.vertex_fans(nearest[merge])  # a merge writes its vertex's fan
     writer = np.concatenate([merge[fan_owner], grow[cavities.rows[inserts[cavities.rows]]]])
     written = np.concatenate([fan, cavities.facets[inserts[cavities.rows]]])
-    reader = np.concatenate([np.arange(len(t)), writer, grow[cavities.rows], grow[cavities.rows_across]])
-    read = np.concatenate([f0, written, cavities.facets, cavities.across])
+    reader = np.concatenate([np.arange(len(t)), merge[fan_owner], grow[cavities.rows],
+                             grow[cavities.fan_rows]])
+    read = np.concatenate([f0, fan, cavities.facets, cavities.outer])
     resolved = _first_independent(reader, read, writer, written, len(t))
     counts["rejected_fixed"] += int(np.count_nonzero(resolved & close & pinned[nearest]))
     counts["rejected_visibility"] += int(np.count_nonzero(resolved[grow] & cavities.blocked))
