@@ -32,6 +32,7 @@ from .quality import QualityReport, make_mesh, measure, mesh_arrays, triangle_no
 
 
 _POLAR_ITERATIONS = 20
+_POLAR_STEP = 1e-7  # quadratic convergence: a step this small leaves an error near 1e-14
 
 
 @dataclass(frozen=True)
@@ -272,7 +273,7 @@ def closest_rotations(cov: np.ndarray) -> np.ndarray:
                        / (np.abs(det) * np.linalg.norm(y.reshape(-1, 9), axis=1)))
         step = 0.5 * (gain[:, None, None] * y + cofactor / (gain * det)[:, None, None])
         x[rows] = step
-        rows = rows[np.abs(step - y).reshape(-1, 9).max(axis=1) >= 1e-13]
+        rows = rows[np.abs(step - y).reshape(-1, 9).max(axis=1) >= _POLAR_STEP]
     use_svd[rows] = True
     if use_svd.any():
         u, _, vt = np.linalg.svd(cov[use_svd])
