@@ -15,7 +15,9 @@ S2 points: uniform on the mesh's surface plus isotropic Gaussian noise of 0.1 me
 Each series ends with a `fit` row: the least-squares exponent of time against n (points
 or vertices) on log-log axes, `exponent_ok` when <= 1.15; `rate_ok` when >= 20,000 points
 are processed per second at 1e4 points. The wall time includes the filter's quality
-reports of its input and output.
+reports of its input and output (measured when read, so not here: the fine step does not
+read them). `seconds` is the best of 3 runs (of 1 or 2 when they take 5 s or more), the
+machine being shared.
 """
 from __future__ import annotations
 
@@ -34,6 +36,7 @@ MAX_POINTS = int(float(os.environ.get("O3DFACE_BENCH_FINE_MAX_POINTS", "1e5")))
 MAX_INSERTS = int(float(os.environ.get("O3DFACE_BENCH_FINE_MAX_INSERTS", "1e4")))
 MAX_VERTICES = int(float(os.environ.get("O3DFACE_BENCH_FINE_MAX_VERTICES", "1e5")))
 MESH_POINTS = 10_000
+REPEATS, REPEAT_BELOW_SECONDS = 3, 5.0  # best of 3 runs, while they take under 5 s in all
 NOISE_EDGES = 0.1
 TITLE = ("Fine deformation scaling: insert_points on the dense generic, S2 on its surface "
          f"+ {NOISE_EDGES} edge noise")
@@ -69,9 +72,12 @@ def _row(series: str, mesh, n: int, params: CavityParams, fixed: np.ndarray) -> 
     rng = np.random.default_rng(0)
     points = uniform_surface_points(mesh, n, rng).astype(float) + rng.normal(0, NOISE_EDGES * edge, (n, 3))
     source = make_mesh(vertices, triangles)
-    start = time.perf_counter()
-    _, report = insert_points(source, points, params=params, fixed=fixed)
-    seconds = time.perf_counter() - start
+    times = []
+    while len(times) < REPEATS and sum(times) < REPEAT_BELOW_SECONDS:
+        start = time.perf_counter()
+        _, report = insert_points(source, points, params=params, fixed=fixed)
+        times.append(time.perf_counter() - start)
+    seconds = min(times)
     return {"series": series, "vertices": len(vertices), "points": n, "seconds": seconds,
             "us_per_point": 1e6 * seconds / n, "points_per_s": n / seconds, "moved": report.moved,
             "inserted": report.inserted, "rejected": n - report.moved - report.inserted,
