@@ -212,42 +212,47 @@ def _rigid_initial_guess(rest: np.ndarray, current: np.ndarray, fixed: np.ndarra
 @dataclass(frozen=True)
 class _Springs:
     """What every local and global step of one solve reuses (the precompute of
-    `solve_springs`): the directed edges (i, j), both ways, (2e,) each, their rest
-    vectors x0_i - x0_j (2e, 3), the (n, 2e) sum over each vertex's edges, the uniform
-    Laplacian, its rest vectors (L x0) (n, 3) and the bending weight mu."""
+    `solve_springs`): the edges (i, j), (e,) each, their rest vectors x0_i - x0_j (e, 3),
+    the (n, e) sums over each vertex's edges (`both`) and with the sign of its end
+    (`incidence`: +1 at i, -1 at j), the uniform Laplacian, its rest vectors (L x0)
+    (n, 3) and the bending weight mu."""
     i: np.ndarray
     j: np.ndarray
     rest_vectors: np.ndarray
-    scatter: sp.csr_matrix
+    both: sp.csr_matrix
+    incidence: sp.csr_matrix
     uniform: sp.csr_matrix
     delta_rest: np.ndarray
     bending_weight: float
 
     @staticmethod
     def build(rest, edges, uniform, bending_weight) -> "_Springs":
-        i, j = np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]]
-        scatter = sp.coo_matrix((np.ones(len(i)), (i, np.arange(len(i)))),
-                                shape=(len(rest), len(i))).tocsr()
-        return _Springs(i, j, rest[i] - rest[j], scatter, uniform, uniform @ rest, bending_weight)
+        i, j = edges[:, 0], edges[:, 1]
+        ends, edge = np.r_[i, j], np.tile(np.arange(len(edges)), 2)
+        shape = (len(rest), len(edges))
+        both = sp.csr_matrix((np.ones(len(ends)), (ends, edge)), shape=shape)
+        incidence = sp.csr_matrix((np.repeat([1.0, -1.0], len(edges)), (ends, edge)), shape=shape)
+        return _Springs(i, j, rest[i] - rest[j], both, incidence, uniform, uniform @ rest,
+                        bending_weight)
 
     def rotations(self, x: np.ndarray) -> np.ndarray:
         """(n, 3, 3) best rotation per vertex for positions x (the local step)."""
         outer = np.einsum("ea,eb->eab", self.rest_vectors, x[self.i] - x[self.j]).reshape(-1, 9)
-        cov = (self.scatter @ outer).reshape(-1, 3, 3)
+        cov = (self.both @ outer).reshape(-1, 3, 3)
         cov += self.bending_weight * np.einsum("na,nb->nab", self.delta_rest, self.uniform @ x)
         return closest_rotations(cov)
 
     def right_hand_side(self, rotations: np.ndarray) -> np.ndarray:
         """b = sum_j (R_i + R_j)/2 (x0_i - x0_j) + mu L^T (R_i (L x0)_i), (n, 3): the
         springs' rest vectors and the curvature normals, rotated (the global step)."""
-        rhs = self.scatter @ self._rotated(rotations)
+        rhs = self.incidence @ self._rotated(rotations)
         return rhs + self.bending_weight * (
             self.uniform.T @ np.einsum("nij,nj->ni", rotations, self.delta_rest))
 
     def energy(self, x: np.ndarray, rotations: np.ndarray) -> float:
         """xi: the sum over the edges of |(x_i - x_j) - (R_i + R_j)/2 (x0_i - x0_j)|^2."""
         d = (x[self.i] - x[self.j]) - self._rotated(rotations)
-        return 0.5 * float(np.einsum("ea,ea->", d, d))
+        return float(np.einsum("ea,ea->", d, d))
 
     def _rotated(self, rotations: np.ndarray) -> np.ndarray:
         return 0.5 * np.einsum("eab,eb->ea", rotations[self.i] + rotations[self.j], self.rest_vectors)
