@@ -131,12 +131,12 @@ class Cavities:
         act, slot, g, _, c = tries.T
         work, t, normal = self.work, self.t[act], self.normal[act]
         then = self.after[act, slot]
-        va, vb = work.vertices[self.loop[act, slot]], work.vertices[self.loop[act, then]]
-        vc = work.vertices[c]
-        ok = ~_folds(np.stack([va, vc]), np.stack([vc, vb]), t, normal).any(axis=0)
-        du, dw = np.stack([self.flat[act, slot], flat_c]), np.stack([flat_c, self.flat[act, then]])
-        sine = _cross2(du, dw)
-        ok &= (sine > self.params.min_sine * np.sqrt(_dots(du, du) * _dots(dw, dw))).all(axis=0)
+        abc = work.vertices[np.stack([self.loop[act, slot], c, self.loop[act, then]])]  # (3, k, 3)
+        ok = ~_folds(abc[:2], abc[1:], t, normal).any(axis=0)
+        flat = np.stack([self.flat[act, slot], flat_c, self.flat[act, then]])
+        du, dw = flat[:2], flat[1:]
+        ok &= (_cross2(du, dw) > self.params.min_sine * np.sqrt(_dots(du, du) * _dots(dw, dw))).all(axis=0)
+        vc = abc[1]
         tried = np.flatnonzero(ok)
         rows = act[tried]
         column = self.size[rows] + _positions_among_equal(rows)
