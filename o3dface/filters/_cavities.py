@@ -152,26 +152,24 @@ class Cavities:
         """The facets' rows and neighbours, and (modified) which fans still fold."""
         self.rows, column = np.nonzero(self.members >= 0)
         self.facets = self.members[self.rows, column]
-        self.fan_rows, self.fan_slots = np.nonzero(self.loop >= 0)
-        self.outer = self.work.neighbours[self.edge_facet[self.fan_rows, self.fan_slots],
-                                          self.edge_corner[self.fan_rows, self.fan_slots]]
+        rows, slots = self.fan_rows, self.fan_slots = np.nonzero(self.loop >= 0)
+        self.fan_after = self.after[rows, slots]
+        self.outer = self.work.neighbours[self.edge_facet[rows, slots], self.edge_corner[rows, slots]]
+        self.fan_edges = self.loop[rows, slots], self.loop[rows, self.fan_after]
         if not self.params.modified:
             self.blocked = np.zeros(len(self.t), bool)
             return
-        rows, slots, work = self.fan_rows, self.fan_slots, self.work
-        a = work.vertices[self.loop[rows, slots]]
-        b = work.vertices[self.loop[rows, self.after[rows, slots]]]
+        a, b = (self.work.vertices[end] for end in self.fan_edges)
         folds = _folds(a, b, self.t[rows], self.normal[rows])
-        d, e = self.flat[rows, slots], self.flat[rows, self.after[rows, slots]]
+        d, e = self.flat[rows, slots], self.flat[rows, self.fan_after]
         angle = np.arctan2(_cross2(d, e), _dots(d, e))
         winding = np.rint(np.bincount(rows, angle, len(self.t)) / (2 * np.pi))
         self.blocked = (np.bincount(rows, folds, len(self.t)) > 0) | (winding != 1)
 
     def fans(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """`balls` of every cavity's fan facets (a, b, t), one a loop slot (fan_rows, fan_slots)."""
-        rows, slots, vertices = self.fan_rows, self.fan_slots, self.work.vertices
-        return balls(vertices[self.loop[rows, slots]],
-                     vertices[self.loop[rows, self.after[rows, slots]]], self.t[rows])
+        a, b = (self.work.vertices[end] for end in self.fan_edges)
+        return balls(a, b, self.t[self.fan_rows])
 
     def max_ratio(self) -> np.ndarray:
         """(g,) the worst radius-edge ratio among each cavity's facets."""
@@ -192,15 +190,13 @@ class Cavities:
         first_rows, first = np.unique(rows, return_index=True)
         base = np.zeros(len(self.t), np.int64)
         base[first_rows] = first
-        after = self.after[rows, slots]
-        triangles = np.stack([self.loop[rows, slots], self.loop[rows, after], apex[rows]], axis=1)
+        triangles = np.stack([self.fan_edges[0][keep], self.fan_edges[1][keep], apex[rows]], axis=1)
         removed = chosen[self.rows]
         facets, rows_removed = self.facets[removed], self.rows[removed]
-        first_corner = self.loop[rows_removed] == work.triangles[facets, 0, None]
-        successor = base[rows_removed] + np.argmax(first_corner, axis=1)
-        order = np.argsort(facets)  # better: the new facet on an edge of the removed one
+        successor = base[rows_removed]  # a new facet of the cavity; where the removed facet
+        order = np.argsort(facets)      # has a boundary edge, the new facet on that edge
         successor[order[np.searchsorted(facets[order], self.edge_facet[rows, slots])]] = base[rows] + slots
-        work.replace(facets, successor, triangles, self.outer[keep], base[rows] + after,
+        work.replace(facets, successor, triangles, self.outer[keep], base[rows] + self.fan_after[keep],
                      tuple(x[keep] for x in fans))
 
 
