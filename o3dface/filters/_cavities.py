@@ -65,7 +65,7 @@ class Cavities:
 
     def _grow(self, p: np.ndarray) -> None:
         """Try every queued boundary slot of every cavity, a level a pass, until no cavity
-        has one left or room for another facet. A try is a row (cavity, slot, facet g,
+        has one left or room for another facet. A try is a column (cavity, slot, facet g,
         corner j of g where the edge starts, third vertex c)."""
         most = self.params.max_cavity
         while True:
@@ -77,21 +77,21 @@ class Cavities:
             slot = self.queue[act, self.head[act] + positions_in_runs(counts)]
             self.head[live] = self.tail[live]
             tries = self._across(act, slot, p)
-            flat_c = _flatten(self.work.vertices[tries[:, 4]], p[tries[:, 0]], self.frame[tries[:, 0]])
+            flat_c = _flatten(self.work.vertices[tries[4]], p[tries[0]], self.frame[tries[0]])
             if self.params.modified:
                 ok = self._visible(tries, flat_c)
-                tries, flat_c = tries[ok], flat_c[ok]
-            keys = tries[:, 0] * self.work.n_vertices + tries[:, 4]
+                tries, flat_c = tries[:, ok], flat_c[ok]
+            keys = tries[0] * self.work.n_vertices + tries[4]
             order = np.argsort(keys, kind="stable")
             first = np.ones(len(keys), bool)
             first[order[1:][keys[order][1:] == keys[order][:-1]]] = False
-            tries, flat_c = tries[first], flat_c[first]
-            rank = _positions_among_equal(tries[:, 0])
-            ok = rank < most - self.size[tries[:, 0]]
-            self._join(tries[ok], flat_c[ok], rank[ok])
+            tries, flat_c = tries[:, first], flat_c[first]
+            rank = _positions_among_equal(tries[0])
+            ok = rank < most - self.size[tries[0]]
+            self._join(tries[:, ok], flat_c[ok], rank[ok])
 
     def _across(self, act: np.ndarray, slot: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """The tries (k, 5) over the edges leaving `slot` of cavities `act` whose facet g
+        """The tries (5, k) over the edges leaving `slot` of cavities `act` whose facet g
         across has a diametral ball holding p and a third vertex c not in the loop."""
         work = self.work
         f, k = self.edge_facet[act, slot], self.edge_corner[act, slot]
@@ -102,13 +102,13 @@ class Cavities:
         gap = p[act] - work.centres[g]
         ok = (g >= 0) & (np.einsum("ij,ij->i", gap, gap) < work.radii[g] ** 2)
         ok &= ~(self.loop[act] == c[:, None]).any(axis=1)
-        return np.stack([act, slot, g, j, c], axis=1)[ok]
+        return np.array([act, slot, g, j, c])[:, ok]
 
     def _join(self, tries: np.ndarray, flat_c: np.ndarray, rank: np.ndarray) -> None:
         """The tries' facets g join across the edges leaving their slots (distinct slots;
         `rank` numbers a cavity's joins of the pass); their third vertices c (tangent
         offsets `flat_c`) enter the loop after the slot; their two other edges are queued."""
-        act, slot, g, j, c = tries.T
+        act, slot, g, j, c = tries
         base = self.size[act] + rank
         new = base + 2
         self.loop[act, new], self.flat[act, new] = c, flat_c
@@ -128,7 +128,7 @@ class Cavities:
         their slots: the new fan facets (a, c, t) and (c, b, t) do not fold (in the
         tangent plane at p and in 3D against the normal) and the sight line t-c does not
         pierce the cavity's facets nor the facets g tried before it in the pass."""
-        act, slot, g, _, c = tries.T
+        act, slot, g, _, c = tries
         work, t, normal = self.work, self.t[act], self.normal[act]
         then = self.after[act, slot]
         abc = work.vertices[np.stack([self.loop[act, slot], c, self.loop[act, then]])]  # (3, k, 3)
