@@ -274,8 +274,8 @@ def closest_rotations(cov: np.ndarray) -> np.ndarray:
         y = x[rows]
         cofactor = cross(y[:, [1, 2, 0]], y[:, [2, 0, 1]])  # rows: det(y) y^-T
         det = np.einsum("ni,ni->n", y[:, 0], cofactor[:, 0])
-        gain = np.sqrt(np.linalg.norm(cofactor.reshape(-1, 9), axis=1)
-                       / (np.abs(det) * np.linalg.norm(y.reshape(-1, 9), axis=1)))
+        gain = (np.einsum("nij,nij->n", cofactor, cofactor)
+                / (det * det * np.einsum("nij,nij->n", y, y))) ** 0.25
         step = 0.5 * (gain[:, None, None] * y + cofactor / (gain * det)[:, None, None])
         x[rows] = step
         rows = rows[np.abs(step - y).reshape(-1, 9).max(axis=1) >= _POLAR_STEP]
