@@ -30,9 +30,10 @@ class Cavities:
     (g,): (modified) a fan facet still folds against the normal at p or the fan winds
     more than once around p.
     `rows` / `facets`: each cavity facet's cavity row and id; `fan_rows` / `fan_slots` /
-    `outer`: each boundary edge's cavity row, loop slot and the facet beyond it (-1 at
-    a border). A cavity's outcome depends on its facets and the facets beyond its
-    boundary only (a tried facet that did not join lies beyond the boundary)."""
+    `fan_after` / `fan_edges` / `outer`: each boundary edge's cavity row, loop slot, next
+    slot, two vertex ids and the facet beyond it (-1 at a border). A cavity's outcome
+    depends on its facets and the facets beyond its boundary only (a tried facet that
+    did not join lies beyond the boundary)."""
 
     def __init__(self, work: WorkingMesh, t: np.ndarray, p: np.ndarray, f0: np.ndarray, params):
         g, most = len(t), params.max_cavity

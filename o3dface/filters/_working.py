@@ -6,9 +6,11 @@ its diametral ball and radius-edge ratio, and whether it is live. Every update t
 batch of independent local changes (cavities that share no triangle, vertex moves) and
 applies them with a few array operations, since a single change touches a handful of
 triangles and numpy's per-call cost would dominate it. A removed triangle remembers one
-triangle of the fan that replaced it, so a point located on the input mesh can be found
-again after later insertions: a descent over edge-neighbours from there finds the
-nearest live triangle in a few steps, whatever the mesh's size and history.
+triangle of the fan that replaced it (the one on its edge, where it had a boundary edge),
+so a point located on the input mesh can be found again after later insertions: a
+descent over edge-neighbours from there finds the nearest live triangle in a few steps,
+whatever the mesh's size and history. Each vertex remembers one of its triangles, from
+which its fan is walked; nothing in an update scans the whole mesh.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ from ..errors import MeshError
 from ._geometry import cross, closest_points_on_triangles, squared_distances_to_triangles
 
 NEXT = np.array([1, 2, 0])  # the corner after corner k
+_SETTLED = 0.5  # a located point's height over its triangle, in circumradii
 _TINY = 1e-300
 
 
@@ -81,8 +84,8 @@ class WorkingMesh:
         triangle while it is live, else the live triangle nearest the point, reached from a
         triangle that replaced it by steps to the nearest of the triangles within two
         edge-neighbours (two, so that a step can pass a vertex all of whose triangles are
-        equally near) while that brings it nearer and until the point projects into the
-        triangle; and the (n, 3) closest points on them."""
+        equally near) while that brings it nearer and until the point settles on the
+        triangle (`_distances`); and the (n, 3) closest points on them."""
         found = triangles.copy()
         moved = np.flatnonzero(~self.alive[found])
         while True:
@@ -90,29 +93,34 @@ class WorkingMesh:
             if not dead.any():
                 break
             found[dead] = self.successor[found[dead]]
-        gap2, inside = self._distances(points[moved], found[moved])
-        moved, gap2 = moved[~inside], gap2[~inside]
+        gap2, settled = self._distances(points[moved], found[moved])
+        moved, gap2 = moved[~settled], gap2[~settled]
         while len(moved):
             start = found[moved, None]
             ring = self.neighbours[found[moved]]
             second = np.where(np.repeat(ring < 0, 3, axis=1), -1, self.neighbours[ring].reshape(-1, 9))
             options = np.concatenate([ring, second], axis=1)
             row, column = np.nonzero((options >= 0) & (options != start))
-            near2, into = np.full(options.shape, np.inf), np.zeros(options.shape, bool)
-            near2[row, column], into[row, column] = self._distances(points[moved[row]], options[row, column])
+            near2, settles = np.full(options.shape, np.inf), np.zeros(options.shape, bool)
+            near2[row, column], settles[row, column] = self._distances(points[moved[row]],
+                                                                       options[row, column])
             best = np.argmin(near2, axis=1)
             rows = np.arange(len(moved))
             best2 = near2[rows, best]
             closer = best2 < gap2
             found[moved[closer]] = options[closer, best[closer]]
-            going = closer & ~into[rows, best]
+            going = closer & ~settles[rows, best]
             moved, gap2 = moved[going], best2[going]
         corners = self.corners(found)
         return found, closest_points_on_triangles(points, corners[:, 0], corners[:, 1], corners[:, 2])
 
     def _distances(self, points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(m,) squared distances from the points to the triangles, and whether each point
+        has settled there: it projects into the triangle from nearer than `_SETTLED` times
+        its circumradius, so that only a steeply folded neighbour could be nearer."""
         corners = self.corners(triangles)
-        return squared_distances_to_triangles(points, corners[:, 0], corners[:, 1], corners[:, 2])
+        gap2, inside = squared_distances_to_triangles(points, corners[:, 0], corners[:, 1], corners[:, 2])
+        return gap2, inside & (gap2 < (_SETTLED * self.radii[triangles]) ** 2)
 
     def vertex_fans(self, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The live triangles around each of the vertex ids `vertices` (k,): pairs of

@@ -21,14 +21,14 @@ move one, or merge with one, is rejected (`rejected_fixed`).
 Order *(our reading)*: all moves first, as one batched spring solve against the input
 mesh, then the insertions in rounds (`_insert_all`): each round takes a window of pending
 points in a fixed shuffled order and handles them all at once with array operations
-(locating, growing the cavities a level a pass, testing, joining), then applies
-the outcome of every point whose triangles no earlier point of the window changes; the
-others wait for the next round. A round thus equals inserting its resolved points one
-by one; a point within r of a vertex inserted before it moves that vertex instead.
-Each point's facet is found in one batched query on the mesh after the moves; when an
-earlier insertion has replaced that facet, the nearest live facet is searched from its
-replacement over edge-neighbours (`WorkingMesh.locate`), so an insertion costs the same
-whatever the mesh's size or how many points came before.
+(locating, growing the cavities a level a pass (`_cavities.Cavities`), testing,
+joining), then applies the outcome of every point whose triangles no earlier point of
+the window that is applied changes; the others wait for the next round. A round thus
+equals inserting its applied points one by one; a point within r of a vertex inserted
+before it moves that vertex instead. Each point's facet is found in one batched query on
+the mesh after the moves; when an earlier insertion has replaced that facet, the nearest
+live facet is searched from its replacement over edge-neighbours (`WorkingMesh.locate`),
+so an insertion costs the same whatever the mesh's size or how many points came before.
 """
 from __future__ import annotations
 
@@ -184,8 +184,9 @@ def _insert_all(work: WorkingMesh, points: np.ndarray, triangles: np.ndarray, ra
     """Algorithm 2 for the (n, 3) points in rounds: each round takes a window of the first
     pending points in a fixed shuffled order (so that a window spreads over the surface
     whatever the input's order) as large as a fraction of the mesh's triangles; a point
-    resolves in its round unless a point before it in the window changes a triangle it
-    reads, the rest wait for the next round, in the same order."""
+    resolves in its round unless a point before it in the window that resolves changes a
+    triangle it reads (`_first_independent`), the rest wait for the next round, in the
+    same order."""
     pending = np.random.default_rng(0).permutation(len(points))
     while len(pending):
         size = max(_MIN_WINDOW, int(_WINDOW * work.n_live))
@@ -199,8 +200,8 @@ def _insert_batch(work: WorkingMesh, t: np.ndarray, triangles: np.ndarray, radiu
                   params: CavityParams, counts: dict, pinned: np.ndarray):
     """One round for the (w, 3) points t: merge each with the nearest corner of its facet
     if within `radius`, else insert it or reject it, updating `counts`, for the points
-    whose outcome no earlier point of the round changes. Returns which points resolved
-    (w,) and the facets they were located on (w,)."""
+    whose outcome no earlier resolved point of the round changes. Returns which points
+    resolved (w,) and the facets they were located on (w,)."""
     f0, p = work.locate(t, triangles)
     corners = work.corners(f0)
     gaps = np.linalg.norm(corners - t[:, None], axis=2)
