@@ -4,7 +4,7 @@ import open3d as o3d
 import pytest
 
 from o3dface.errors import InputError
-from o3dface.filters.cavity import CavityParams, insert_points
+from o3dface.filters.cavity import CavityParams, _first_independent, insert_points
 from o3dface.filters.quality import mesh_arrays, triangle_normals
 from o3dface.filters.springs import SpringParams
 from o3dface.head import load_generic
@@ -179,3 +179,13 @@ def test_counts_stay_within_two_percent_of_the_one_by_one_insertion(name):
     assert abs(len(result.vertices) - n_vertices) <= slack
     assert abs(len(result.triangles) - n_triangles) <= 2 * slack
     assert r.quality_after.edge_manifold and r.quality_after.oriented
+
+
+def test_a_point_waits_only_for_an_earlier_point_of_the_round_that_resolves():
+    """Point 0 writes facet 5; point 1 reads 5 and writes 6; point 2 reads 6; point 3 reads
+    facet 5 and 7, which nobody writes. Inserted one by one in this order: 1 must wait for
+    0, so 2 sees 6 unchanged and resolves; 3 waits for 0."""
+    reader, read = np.array([0, 1, 1, 2, 3, 3]), np.array([5, 5, 6, 6, 5, 7])
+    writer, written = np.array([0, 1]), np.array([5, 6])
+    resolved = _first_independent(reader, read, writer, written, 4)
+    assert resolved.tolist() == [True, False, True, False]
