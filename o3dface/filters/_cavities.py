@@ -29,8 +29,11 @@ class Cavities:
     vertex's offset from p in the tangent plane, on the axes `frame` (g, 2, 3). `blocked`
     (g,): (modified) a fan facet still folds against the normal at p or the fan winds
     more than once around p.
-    `rows` / `facets` / `across`: each cavity facet's cavity row, id and edge-neighbours
-    (three entries a facet)."""
+    `rows` / `facets`: each cavity facet's cavity row and id; `fan_rows` / `fan_slots` /
+    `fan_after` / `fan_edges` / `outer`: each boundary edge's cavity row, loop slot, next
+    slot, two vertex ids and the facet beyond it (-1 at a border). A cavity's outcome
+    depends on its facets and the facets beyond its boundary only (a tried facet that
+    did not join lies beyond the boundary)."""
 
     def __init__(self, work: WorkingMesh, t: np.ndarray, p: np.ndarray, f0: np.ndarray, params):
         g, most = len(t), params.max_cavity
@@ -63,7 +66,7 @@ class Cavities:
 
     def _grow(self, p: np.ndarray) -> None:
         """Try every queued boundary slot of every cavity, a level a pass, until no cavity
-        has one left or room for another facet. A try is a row (cavity, slot, facet g,
+        has one left or room for another facet. A try is a column (cavity, slot, facet g,
         corner j of g where the edge starts, third vertex c)."""
         most = self.params.max_cavity
         while True:
@@ -72,24 +75,24 @@ class Cavities:
                 return
             counts = (self.tail - self.head)[live]
             act = np.repeat(live, counts)
-            slot = self.queue[act, self.head[act] + _ranks(counts)]
+            slot = self.queue[act, self.head[act] + positions_in_runs(counts)]
             self.head[live] = self.tail[live]
             tries = self._across(act, slot, p)
-            flat_c = _flatten(self.work.vertices[tries[:, 4]], p[tries[:, 0]], self.frame[tries[:, 0]])
+            flat_c = _flatten(self.work.vertices[tries[4]], p[tries[0]], self.frame[tries[0]])
             if self.params.modified:
                 ok = self._visible(tries, flat_c)
-                tries, flat_c = tries[ok], flat_c[ok]
-            keys = tries[:, 0] * self.work.n_vertices + tries[:, 4]
+                tries, flat_c = tries[:, ok], flat_c[ok]
+            keys = tries[0] * self.work.n_vertices + tries[4]
             order = np.argsort(keys, kind="stable")
             first = np.ones(len(keys), bool)
             first[order[1:][keys[order][1:] == keys[order][:-1]]] = False
-            tries, flat_c = tries[first], flat_c[first]
-            rank = _ranks_in_runs(tries[:, 0])
-            ok = rank < most - self.size[tries[:, 0]]
-            self._join(tries[ok], flat_c[ok], rank[ok])
+            tries, flat_c = tries[:, first], flat_c[first]
+            rank = _positions_among_equal(tries[0])
+            ok = rank < most - self.size[tries[0]]
+            self._join(tries[:, ok], flat_c[ok], rank[ok])
 
     def _across(self, act: np.ndarray, slot: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """The tries (k, 5) over the edges leaving `slot` of cavities `act` whose facet g
+        """The tries (5, k) over the edges leaving `slot` of cavities `act` whose facet g
         across has a diametral ball holding p and a third vertex c not in the loop."""
         work = self.work
         f, k = self.edge_facet[act, slot], self.edge_corner[act, slot]
@@ -100,13 +103,13 @@ class Cavities:
         gap = p[act] - work.centres[g]
         ok = (g >= 0) & (np.einsum("ij,ij->i", gap, gap) < work.radii[g] ** 2)
         ok &= ~(self.loop[act] == c[:, None]).any(axis=1)
-        return np.stack([act, slot, g, j, c], axis=1)[ok]
+        return np.array([act, slot, g, j, c])[:, ok]
 
     def _join(self, tries: np.ndarray, flat_c: np.ndarray, rank: np.ndarray) -> None:
         """The tries' facets g join across the edges leaving their slots (distinct slots;
         `rank` numbers a cavity's joins of the pass); their third vertices c (tangent
         offsets `flat_c`) enter the loop after the slot; their two other edges are queued."""
-        act, slot, g, j, c = tries.T
+        act, slot, g, j, c = tries
         base = self.size[act] + rank
         new = base + 2
         self.loop[act, new], self.flat[act, new] = c, flat_c
@@ -126,21 +129,21 @@ class Cavities:
         their slots: the new fan facets (a, c, t) and (c, b, t) do not fold (in the
         tangent plane at p and in 3D against the normal) and the sight line t-c does not
         pierce the cavity's facets nor the facets g tried before it in the pass."""
-        act, slot, g, _, c = tries.T
+        act, slot, g, _, c = tries
         work, t, normal = self.work, self.t[act], self.normal[act]
         then = self.after[act, slot]
-        va, vb = work.vertices[self.loop[act, slot]], work.vertices[self.loop[act, then]]
-        vc = work.vertices[c]
-        ok = ~_folds(np.stack([va, vc]), np.stack([vc, vb]), t, normal).any(axis=0)
-        du, dw = np.stack([self.flat[act, slot], flat_c]), np.stack([flat_c, self.flat[act, then]])
-        sine = _cross2(du, dw)
-        ok &= (sine > self.params.min_sine * np.sqrt(_dots(du, du) * _dots(dw, dw))).all(axis=0)
+        abc = work.vertices[np.stack([self.loop[act, slot], c, self.loop[act, then]])]  # (3, k, 3)
+        ok = ~_folds(abc[:2], abc[1:], t, normal).any(axis=0)
+        flat = np.stack([self.flat[act, slot], flat_c, self.flat[act, then]])
+        du, dw = flat[:2], flat[1:]
+        ok &= (_cross2(du, dw) > self.params.min_sine * np.sqrt(_dots(du, du) * _dots(dw, dw))).all(axis=0)
+        vc = abc[1]
         tried = np.flatnonzero(ok)
         rows = act[tried]
-        column = self.size[rows] + _ranks_in_runs(rows)
+        column = self.size[rows] + _positions_among_equal(rows)
         self.members[rows, column] = g[tried]
         pair = np.repeat(tried, column)
-        corners = work.corners(self.members[act[pair], _ranks(column)])
+        corners = work.corners(self.members[act[pair], positions_in_runs(column)])
         self.members[rows, column] = -1
         pierced = segments_pierce(t[pair], vc[pair], corners[:, 0], corners[:, 1], corners[:, 2])
         ok[pair[pierced]] = False
@@ -150,26 +153,24 @@ class Cavities:
         """The facets' rows and neighbours, and (modified) which fans still fold."""
         self.rows, column = np.nonzero(self.members >= 0)
         self.facets = self.members[self.rows, column]
-        self.across = self.work.neighbours[self.facets].ravel()
-        self.rows_across = np.repeat(self.rows, 3)
-        self.fan_rows, self.fan_slots = np.nonzero(self.loop >= 0)
+        rows, slots = self.fan_rows, self.fan_slots = np.nonzero(self.loop >= 0)
+        self.fan_after = self.after[rows, slots]
+        self.outer = self.work.neighbours[self.edge_facet[rows, slots], self.edge_corner[rows, slots]]
+        self.fan_edges = self.loop[rows, slots], self.loop[rows, self.fan_after]
         if not self.params.modified:
             self.blocked = np.zeros(len(self.t), bool)
             return
-        rows, slots, work = self.fan_rows, self.fan_slots, self.work
-        a = work.vertices[self.loop[rows, slots]]
-        b = work.vertices[self.loop[rows, self.after[rows, slots]]]
+        a, b = (self.work.vertices[end] for end in self.fan_edges)
         folds = _folds(a, b, self.t[rows], self.normal[rows])
-        d, e = self.flat[rows, slots], self.flat[rows, self.after[rows, slots]]
+        d, e = self.flat[rows, slots], self.flat[rows, self.fan_after]
         angle = np.arctan2(_cross2(d, e), _dots(d, e))
         winding = np.rint(np.bincount(rows, angle, len(self.t)) / (2 * np.pi))
         self.blocked = (np.bincount(rows, folds, len(self.t)) > 0) | (winding != 1)
 
     def fans(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """`balls` of every cavity's fan facets (a, b, t), one a loop slot (fan_rows, fan_slots)."""
-        rows, slots, vertices = self.fan_rows, self.fan_slots, self.work.vertices
-        return balls(vertices[self.loop[rows, slots]],
-                     vertices[self.loop[rows, self.after[rows, slots]]], self.t[rows])
+        a, b = (self.work.vertices[end] for end in self.fan_edges)
+        return balls(a, b, self.t[self.fan_rows])
 
     def max_ratio(self) -> np.ndarray:
         """(g,) the worst radius-edge ratio among each cavity's facets."""
@@ -190,22 +191,22 @@ class Cavities:
         first_rows, first = np.unique(rows, return_index=True)
         base = np.zeros(len(self.t), np.int64)
         base[first_rows] = first
-        after = self.after[rows, slots]
-        triangles = np.stack([self.loop[rows, slots], self.loop[rows, after], apex[rows]], axis=1)
-        outer = work.neighbours[self.edge_facet[rows, slots], self.edge_corner[rows, slots]]
+        triangles = np.stack([self.fan_edges[0][keep], self.fan_edges[1][keep], apex[rows]], axis=1)
         removed = chosen[self.rows]
         facets, rows_removed = self.facets[removed], self.rows[removed]
-        first_corner = self.loop[rows_removed] == work.triangles[facets, 0, None]
-        work.replace(facets, base[rows_removed] + np.argmax(first_corner, axis=1), triangles, outer,
-                     base[rows] + after, tuple(x[keep] for x in fans))
+        successor = base[rows_removed]  # a new facet of the cavity; where the removed facet
+        order = np.argsort(facets)      # has a boundary edge, the new facet on that edge
+        successor[order[np.searchsorted(facets[order], self.edge_facet[rows, slots])]] = base[rows] + slots
+        work.replace(facets, successor, triangles, self.outer[keep], base[rows] + self.fan_after[keep],
+                     tuple(x[keep] for x in fans))
 
 
-def _ranks(counts: np.ndarray) -> np.ndarray:
+def positions_in_runs(counts: np.ndarray) -> np.ndarray:
     """0, 1, .., counts[0] - 1, 0, 1, .., counts[1] - 1, ...: positions within runs."""
     return np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
 
 
-def _ranks_in_runs(rows: np.ndarray) -> np.ndarray:
+def _positions_among_equal(rows: np.ndarray) -> np.ndarray:
     """(m,) each entry's position among the equal entries before it in sorted `rows`."""
     index = np.arange(len(rows))
     first = np.ones(len(rows), bool)

@@ -21,14 +21,14 @@ move one, or merge with one, is rejected (`rejected_fixed`).
 Order *(our reading)*: all moves first, as one batched spring solve against the input
 mesh, then the insertions in rounds (`_insert_all`): each round takes a window of pending
 points in a fixed shuffled order and handles them all at once with array operations
-(locating, growing the cavities a level a pass, testing, joining), then applies
-the outcome of every point whose triangles no earlier point of the window changes; the
-others wait for the next round. A round thus equals inserting its resolved points one
-by one; a point within r of a vertex inserted before it moves that vertex instead.
-Each point's facet is found in one batched query on the mesh after the moves; when an
-earlier insertion has replaced that facet, the nearest live facet is searched from its
-replacement over edge-neighbours (`WorkingMesh.locate`), so an insertion costs the same
-whatever the mesh's size or how many points came before.
+(locating, growing the cavities a level a pass (`_cavities.Cavities`), testing,
+joining), then applies the outcome of every point whose triangles no earlier point of
+the window that is applied changes; the others wait for the next round. A round thus
+equals inserting its applied points one by one; a point within r of a vertex inserted
+before it moves that vertex instead. Each point's facet is found in one batched query on
+the mesh after the moves; when an earlier insertion has replaced that facet, the nearest
+live facet is searched from its replacement over edge-neighbours (`WorkingMesh.locate`),
+so an insertion costs the same whatever the mesh's size or how many points came before.
 """
 from __future__ import annotations
 
@@ -41,7 +41,7 @@ import open3d as o3d
 
 from ..errors import InputError
 from ..raycasting import raycasting_scene
-from ._cavities import Cavities
+from ._cavities import Cavities, positions_in_runs
 from ._working import WorkingMesh
 from .quality import QualityReport, make_mesh, measure, mesh_arrays
 from .springs import SpringParams, move_locally, unique_edges
@@ -184,8 +184,9 @@ def _insert_all(work: WorkingMesh, points: np.ndarray, triangles: np.ndarray, ra
     """Algorithm 2 for the (n, 3) points in rounds: each round takes a window of the first
     pending points in a fixed shuffled order (so that a window spreads over the surface
     whatever the input's order) as large as a fraction of the mesh's triangles; a point
-    resolves in its round unless a point before it in the window changes a triangle it
-    reads, the rest wait for the next round, in the same order."""
+    resolves in its round unless a point before it in the window that resolves changes a
+    triangle it reads (`_first_independent`), the rest wait for the next round, in the
+    same order."""
     pending = np.random.default_rng(0).permutation(len(points))
     while len(pending):
         size = max(_MIN_WINDOW, int(_WINDOW * work.n_live))
@@ -199,8 +200,8 @@ def _insert_batch(work: WorkingMesh, t: np.ndarray, triangles: np.ndarray, radiu
                   params: CavityParams, counts: dict, pinned: np.ndarray):
     """One round for the (w, 3) points t: merge each with the nearest corner of its facet
     if within `radius`, else insert it or reject it, updating `counts`, for the points
-    whose outcome no earlier point of the round changes. Returns which points resolved
-    (w,) and the facets they were located on (w,)."""
+    whose outcome no earlier resolved point of the round changes. Returns which points
+    resolved (w,) and the facets they were located on (w,)."""
     f0, p = work.locate(t, triangles)
     corners = work.corners(f0)
     gaps = np.linalg.norm(corners - t[:, None], axis=2)
@@ -213,20 +214,20 @@ def _insert_batch(work: WorkingMesh, t: np.ndarray, triangles: np.ndarray, radiu
     ratio_bound = np.maximum(params.max_radius_edge_ratio, cavities.max_ratio())
     curved = ~cavities.blocked & (cavities.max_fan(fans[2]) > ratio_bound)
     inserts = ~cavities.blocked & ~curved
-    merged, first = np.unique(nearest[merge], return_index=True)
-    fan_owner, fan = work.vertex_fans(merged)
-    writer = np.concatenate([merge[first][fan_owner], grow[cavities.rows[inserts[cavities.rows]]]])
+    fan_owner, fan = work.vertex_fans(nearest[merge])  # a merge writes its vertex's fan
+    writer = np.concatenate([merge[fan_owner], grow[cavities.rows[inserts[cavities.rows]]]])
     written = np.concatenate([fan, cavities.facets[inserts[cavities.rows]]])
-    reader = np.concatenate([np.arange(len(t)), writer, grow[cavities.rows], grow[cavities.rows_across]])
-    read = np.concatenate([f0, written, cavities.facets, cavities.across])
-    resolved = ~_read_after_write(reader, read, writer, written, len(t))
+    reader = np.concatenate([np.arange(len(t)), merge[fan_owner], grow[cavities.rows],
+                             grow[cavities.fan_rows]])
+    read = np.concatenate([f0, fan, cavities.facets, cavities.outer])
+    resolved = _first_independent(reader, read, writer, written, len(t))
     counts["rejected_fixed"] += int(np.count_nonzero(resolved & close & pinned[nearest]))
     counts["rejected_visibility"] += int(np.count_nonzero(resolved[grow] & cavities.blocked))
     counts["rejected_curvature"] += int(np.count_nonzero(resolved[grow] & curved))
-    move = merge[resolved[merge]]  # each the first of the round to merge with its vertex
+    move = merge[resolved[merge]]  # distinct vertices: a later merge reads the fan
     if len(move):
         work.move_vertices(nearest[move], 0.5 * (work.vertices[nearest[move]] + t[move]),
-                           fan[resolved[merge[first]][fan_owner]])
+                           fan[resolved[merge][fan_owner]])
         counts["moved"] += len(move)
     chosen = inserts & resolved[grow]
     if chosen.any():
@@ -237,16 +238,25 @@ def _insert_batch(work: WorkingMesh, t: np.ndarray, triangles: np.ndarray, radiu
     return resolved, f0
 
 
-def _read_after_write(reader, read, writer, written, n: int) -> np.ndarray:
-    """(n,) which points read a triangle (`read`, -1 for none) that a point before them
-    writes: pairs (point, triangle id) of reads and writes."""
-    stale = np.zeros(n, bool)
-    if not len(written):
-        return stale
-    order = np.lexsort((writer, written))
-    triangle, first = np.unique(written[order], return_index=True)
-    first_writer = writer[order][first]
-    at = np.minimum(np.searchsorted(triangle, read), len(triangle) - 1)
-    hit = (read >= 0) & (triangle[at] == read)
-    stale[reader[hit][first_writer[at[hit]] < reader[hit]]] = True
-    return stale
+def _first_independent(reader, read, writer, written, n: int) -> np.ndarray:
+    """(n,) which points resolve in the round: those that read no triangle that a point
+    before them writes and resolves (the outcome of inserting the resolved points one by
+    one in window order). Reads and writes are pairs (point, triangle id, -1 for none).
+    Decided a wave at a time: a point whose earlier writers are all decided resolves
+    unless one of them resolved; the first undecided point is decided every wave."""
+    order = np.argsort(written, kind="stable")
+    triangles, writers = written[order], writer[order]
+    low, high = np.searchsorted(triangles, read), np.searchsorted(triangles, read, "right")
+    count = high - low
+    later, earlier = np.repeat(reader, count), writers[np.repeat(low, count) + positions_in_runs(count)]
+    keep = earlier < later
+    later, earlier = later[keep], earlier[keep]
+    state = np.zeros(n, np.int8)  # 0 undecided, 1 resolves, 2 waits
+    while (state == 0).any():
+        before = state[earlier]
+        blocked = np.bincount(later[before == 1], minlength=n) > 0
+        waiting = np.bincount(later[before == 0], minlength=n) > 0
+        undecided = state == 0
+        state[undecided & blocked] = 2
+        state[undecided & ~blocked & ~waiting] = 1
+    return state == 1
