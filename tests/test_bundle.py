@@ -64,6 +64,37 @@ def test_gross_outliers_are_dropped_and_the_focal_stays_right():
     assert calib.rmse < 0.75
 
 
+def test_sightings_a_few_pixels_off_are_dropped_by_the_outlier_rounds():
+    """Errors of 2-4 px pass the projective stage's 5 px threshold; the bundle's rounds
+    (4 sigma of 0.3 px noise) must drop nearly all of them (one shared with a short
+    track's other sightings can hide), leaving the residual at the noise level."""
+    scene = make_scene(SceneParams(noise_px=0.3), seed=4)
+    rng = np.random.default_rng(5)
+    obs = scene.observations
+    bad = rng.choice(len(obs.view), len(obs.view) // 20, replace=False)
+    xy = obs.xy.copy()
+    xy[bad, 0] += rng.uniform(2.0, 4.0, len(bad))
+    calib = calibrate(obs.with_xy(xy), scene.image_size)
+    plain = calibrate(obs.with_xy(xy), scene.image_size, params=CalibrationParams(outlier_rounds=0))
+    assert calib.inliers[bad].mean() < 0.1 and plain.inliers[bad].mean() > 0.9
+    assert calib.inliers.sum() >= 0.98 * (len(obs.view) - len(bad))
+    assert calib.rmse < 0.3 * np.sqrt(2) < 1.5 * 0.3 * np.sqrt(2) < plain.rmse
+    assert calib.K[0, 0] == pytest.approx(scene.K[0, 0], rel=0.02)
+
+
+def test_tracks_beyond_max_tracks_are_triangulated_with_the_calibrated_cameras():
+    scene = make_scene(SceneParams(), seed=9)
+    calib = calibrate(scene.observations, scene.image_size, params=CalibrationParams(max_tracks=60))
+    assert calib.report.n_points == len(scene.points) and calib.inliers.all()
+    assert np.nanmax(calib.point_errors) < 1e-3
+    C = -np.einsum("nji,nj->ni", calib.R, calib.t)
+    C_true = -np.einsum("nji,nj->ni", scene.R, scene.t)
+    scale = np.linalg.norm(np.diff(C_true, axis=0), axis=1).sum() / np.linalg.norm(np.diff(C, axis=0), axis=1).sum()
+    # the distance of every point to the first camera, in the truth's units: exact for the core and the rest
+    depth = np.linalg.norm(calib.points - C[0], axis=1) * scale
+    np.testing.assert_allclose(depth, np.linalg.norm(scene.points - C_true[0], axis=1), rtol=1e-6)
+
+
 def test_free_principal_point_is_reported_undetermined_vertically_under_yaw():
     scene = make_scene(SceneParams(n_points=150, noise_px=0.5), seed=1)
     params = CalibrationParams(bundle=BundleParams(free_principal_point=True))

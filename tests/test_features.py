@@ -119,12 +119,12 @@ def test_tracks_hold_one_sighting_per_view_and_report_their_stages(sample_tracks
 
 def test_followed_tracks_span_more_views_and_reproject_closer_than_matched_ones(sample, followed_and_matched):
     _, _, cameras, _, _ = sample
-    spans, medians = [], []
+    long_tracks, medians = [], []
     for tracks in followed_and_matched:
         s2 = np.array([label is None for label in tracks.labels])
-        spans.append(np.mean(np.bincount(tracks.track)[s2]))
+        long_tracks.append(np.sum(np.bincount(tracks.track)[s2] >= 5))
         medians.append(np.median(_triangulate(tracks, cameras)[1][s2[tracks.track]]))
-    assert spans[0] >= 3.0 and spans[0] > 1.2 * spans[1]
+    assert long_tracks[0] >= 200 and long_tracks[0] > 4 * long_tracks[1]
     assert medians[0] < 0.3 and medians[0] < medians[1]
 
 
