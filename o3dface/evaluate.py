@@ -169,11 +169,15 @@ def _region_pairs(landmarks) -> dict[str, list[tuple[str, str]]]:
 
 
 def _front_depth(mesh, points: np.ndarray) -> np.ndarray:
-    """z of the first surface hit by a ray cast along -z through each point's (x, y); nan on a miss."""
+    """z of the first surface hit by a ray cast along -z through each point's (x, y); nan on
+    a miss, or where the first facet hit faces away (-z): the ray went through a hole, such
+    as an eye or mouth opening a range scan does not see into."""
     top = np.asarray(mesh.vertices)[:, 2].max() + 1.0
     rays = np.hstack([points[:, :2], np.full((len(points), 1), top), np.tile([0.0, 0.0, -1.0], (len(points), 1))])
-    hit = mesh_scene(mesh).cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy().astype(float)
-    return np.where(np.isfinite(hit), top - hit, np.nan)
+    hit = mesh_scene(mesh).cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
+    t = hit["t_hit"].numpy().astype(float)
+    facing = hit["primitive_normals"].numpy()[:, 2] > 0
+    return np.where(np.isfinite(t) & facing, top - t, np.nan)
 
 
 def _face_distances(sampled, target, centre, radius, params) -> np.ndarray:

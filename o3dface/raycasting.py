@@ -21,3 +21,8 @@ def mesh_scene(mesh: o3d.geometry.TriangleMesh) -> o3d.t.geometry.RaycastingScen
 def float_tensor(array: np.ndarray) -> o3d.core.Tensor:
     """(…, k) array -> contiguous float32 Open3D tensor (points, rays)."""
     return o3d.core.Tensor(np.ascontiguousarray(array, dtype=np.float32))
+
+
+def first_hits(scene: o3d.t.geometry.RaycastingScene, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """(n, 3) ray origins and unit directions -> (n,) distance to the first hit (inf: none)."""
+    return scene.cast_rays(float_tensor(np.hstack([origins, directions])))["t_hit"].numpy().astype(float)

@@ -23,7 +23,7 @@ from .errors import InputError, OutputError
 from .io import (Cameras, Features, Landmarks, View, read_landmarks, read_mesh, write_cameras,
                  write_features, write_image, write_landmarks, write_mesh)
 from .labels import LABELS
-from .raycasting import mesh_scene
+from .raycasting import first_hits, mesh_scene
 from .render import RenderParams, intrinsics, orbit_pose, raycast
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets"
@@ -227,7 +227,8 @@ class IctParams:
 
 def ict_subject(seed: int, params: IctParams = IctParams()) -> Subject:
     """A new person from the ICT identity modes: head = generic + sum_k c_k delta_k, its eye
-    and mouth openings capped, a procedural skin drawn with `seed`; units cm."""
+    and mouth openings capped, a procedural skin drawn with `seed`; units cm. Its scan is
+    what a range scanner sees of it (`range_scan_surface`), as for the sample."""
     model = _ict_model()
     shape_rng, skin_rng = np.random.default_rng(seed).spawn(2)
     coeffs = np.clip(shape_rng.normal(0.0, params.spread, len(model["deltas"])), -2.5 * params.spread, 2.5 * params.spread)
@@ -240,7 +241,41 @@ def ict_subject(seed: int, params: IctParams = IctParams()) -> Subject:
     mesh.compute_vertex_normals()
     points = {label: V[index].copy() for label, index in model["labels"].items()}
     landmarks = Landmarks(points, "cm", float(V[:, 1].max() - points["chin"][1]))
-    return Subject(f"ict:{seed}", mesh, mesh, landmarks, (ICT_DIR.resolve(),))
+    return Subject(f"ict:{seed}", mesh, range_scan_surface(mesh), landmarks, (ICT_DIR.resolve(),))
+
+
+def range_scan_surface(surface: o3d.geometry.TriangleMesh, max_pitch_deg: float = 10.0,
+                       n_yaw: int = 180, n_pitch: int = 7) -> o3d.geometry.TriangleMesh:
+    """The part of the closed surface a cylindrical range scanner sees, as in the paper's
+    Cyberware ground truth: facets that some ray from outside, within `max_pitch_deg` of
+    horizontal, reaches. The eye sockets behind closed lids and the inside of the mouth
+    and nostrils go (no photograph sees them either); so does whatever is left
+    disconnected from the head."""
+    V, F = np.asarray(surface.vertices), np.asarray(surface.triangles)
+    yaw, pitch = np.meshgrid(np.radians(np.arange(n_yaw) * 360.0 / n_yaw),
+                             np.radians(np.linspace(-max_pitch_deg, max_pitch_deg, n_pitch)))
+    yaw, pitch = yaw.ravel(), pitch.ravel()
+    directions = np.stack([np.sin(yaw) * np.cos(pitch), np.sin(pitch), np.cos(yaw) * np.cos(pitch)], 1)
+    centroids = V[F].mean(axis=1)
+    normals = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    facet, ray = np.nonzero(normals @ directions.T > 0.05)
+    lift = 1e-4 * np.linalg.norm(np.ptp(V, axis=0))
+    escapes = np.isinf(first_hits(mesh_scene(surface), centroids[facet] + lift * normals[facet],
+                                  directions[ray]))
+    seen = np.bincount(facet, weights=escapes, minlength=len(F)) > 0
+    visible = o3d.geometry.TriangleMesh(surface)
+    visible.remove_triangles_by_mask(~seen)
+    while True:  # keep the head's component, and no vertex where two fans only touch
+        component, sizes, _ = visible.cluster_connected_triangles()
+        visible.remove_triangles_by_mask(np.asarray(component) != int(np.argmax(sizes)))
+        pinched = np.asarray(visible.get_non_manifold_vertices())
+        if len(pinched) == 0:
+            break
+        visible.remove_triangles_by_mask(np.isin(np.asarray(visible.triangles), pinched).any(axis=1))
+    visible.remove_unreferenced_vertices()
+    visible.compute_vertex_normals()
+    return visible
 
 
 def read_obj_in_order(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -67,6 +67,7 @@ class TrackingParams:
     refine_neighbours: int = 12
     weight_sigma: float = 0.25
     max_refine_px: float = 2.0
+    refine_iterations: int = 5
     clahe: float = 2.0
 
     def check(self) -> None:
@@ -212,7 +213,9 @@ def _relative_response(image: np.ndarray, corners: np.ndarray, params: TrackingP
     """(n,) Harris response at the corners over the strongest in the image: the measure
     `quality` thresholds, comparable between views."""
     response = cv2.cornerHarris(np.float32(image), params.block_px, 3, params.harris_k)
-    col, row = np.rint(corners).astype(int).T
+    h, w = response.shape
+    col = np.clip(np.rint(corners[:, 0]).astype(int), 0, w - 1)
+    row = np.clip(np.rint(corners[:, 1]).astype(int), 0, h - 1)
     return response[row, col] / max(float(response.max()), 1e-12)
 
 
@@ -273,9 +276,10 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
     moves more than max_refine_px or ends with NCC < min_ncc is dropped."""
     out = positions.copy()
     n_views = positions.shape[1]
-    half = _odd(params.window_px * scale) // 2
+    sigma = params.weight_sigma * (_odd(params.window_px * scale) // 2)
+    half = int(np.ceil(3 * sigma))  # the Gaussian's weight beyond 3 sigma is below 1 %
     grid = np.stack(np.meshgrid(np.arange(-half, half + 1.0), np.arange(-half, half + 1.0)), -1).reshape(-1, 2)
-    weights = np.exp(-0.5 * (grid ** 2).sum(axis=1) / (params.weight_sigma * half) ** 2)
+    weights = np.exp(-0.5 * (grid ** 2).sum(axis=1) / sigma ** 2)
     floats = [np.float32(g) for g in images]
     gradients = [(cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8, cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8)
                  for g in floats]
@@ -288,7 +292,7 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
             A = _local_affine(positions[pool, s], positions[pool, u], positions[both, s], params.refine_neighbours)
             template = _sample(floats[s], positions[both, s][:, None] + grid[None])
             xu = positions[both, u].copy()
-            for _ in range(8):
+            for _ in range(params.refine_iterations):
                 where = xu[:, None] + np.einsum("nij,kj->nki", A, grid)
                 patch = _sample(floats[u], where)
                 gx, gy = _sample(gradients[u][0], where), _sample(gradients[u][1], where)

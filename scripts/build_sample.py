@@ -31,7 +31,8 @@ from o3dface.errors import InputError, MeshError, SchemaError
 from o3dface.io import (Landmarks, atomic_path, read_image, write_image, write_landmarks,
                         write_mesh, write_text)
 from o3dface.labels import LABELS, MIDLINE, MIRROR_PAIRS
-from o3dface.raycasting import mesh_scene
+from o3dface.raycasting import first_hits, mesh_scene
+from o3dface.synth import range_scan_surface
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -193,39 +194,6 @@ def merged_surface(scan: Scan) -> o3d.geometry.TriangleMesh:
     return mesh
 
 
-def range_scan_surface(surface: o3d.geometry.TriangleMesh, max_pitch_deg: float = 10.0,
-                       n_yaw: int = 180, n_pitch: int = 7) -> o3d.geometry.TriangleMesh:
-    """The part of the closed surface a cylindrical range scanner sees, as in the paper's
-    Cyberware ground truth: facets that some ray from outside, within `max_pitch_deg` of
-    horizontal, reaches. The eye sockets behind the closed lids and the inside of the
-    mouth and nostrils go; so does whatever is left disconnected from the head."""
-    V, F = np.asarray(surface.vertices), np.asarray(surface.triangles)
-    yaw, pitch = np.meshgrid(np.radians(np.arange(n_yaw) * 360.0 / n_yaw),
-                             np.radians(np.linspace(-max_pitch_deg, max_pitch_deg, n_pitch)))
-    yaw, pitch = yaw.ravel(), pitch.ravel()
-    directions = np.stack([np.sin(yaw) * np.cos(pitch), np.sin(pitch), np.cos(yaw) * np.cos(pitch)], 1)
-    centroids = V[F].mean(axis=1)
-    normals = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    facet, ray = np.nonzero(normals @ directions.T > 0.05)
-    lift = 1e-4 * np.linalg.norm(np.ptp(V, axis=0))
-    escapes = np.isinf(first_hits(mesh_scene(surface), centroids[facet] + lift * normals[facet],
-                                  directions[ray]))
-    seen = np.bincount(facet, weights=escapes, minlength=len(F)) > 0
-    visible = o3d.geometry.TriangleMesh(surface)
-    visible.remove_triangles_by_mask(~seen)
-    while True:  # keep the head's component, and no vertex where two fans only touch
-        component, sizes, _ = visible.cluster_connected_triangles()
-        visible.remove_triangles_by_mask(np.asarray(component) != int(np.argmax(sizes)))
-        pinched = np.asarray(visible.get_non_manifold_vertices())
-        if len(pinched) == 0:
-            break
-        visible.remove_triangles_by_mask(np.isin(np.asarray(visible.triangles), pinched).any(axis=1))
-    visible.remove_unreferenced_vertices()
-    visible.compute_vertex_normals()
-    return visible
-
-
 def write_textured_obj(path: Path, scan: Scan, protect) -> None:
     """OBJ (one vt per vertex, same indices) + MTL + the albedo JPEG copied byte for byte."""
     texture_name, mtl_name = f"{path.stem}_texture.jpg", f"{path.stem}.mtl"
@@ -304,12 +272,6 @@ def height_field(scene, centre: np.ndarray, params: MidlineParams):
     if not np.all(np.isfinite(t)):
         raise InputError("front_clicks.json", f"the search square around {centre} leaves the scan")
     return xs, ys, FRONT_Z - t.reshape(gx.shape)
-
-
-def first_hits(scene, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
-    """(n, 3) ray origins and unit directions -> (n,) distance to the first hit (inf: none)."""
-    rays = o3d.core.Tensor(np.hstack([origins, directions]), dtype=o3d.core.float32)
-    return scene.cast_rays(rays)["t_hit"].numpy().astype(float)
 
 
 # ---------------------------------------------------------------- pictures
