@@ -234,7 +234,7 @@ def _step(image_a, image_b, xa, s1_a, s1_b, mask_b, params: TrackingParams, scal
     if affine is None or len(xa) == 0:
         return xa.copy(), np.zeros(len(xa), bool)
     guess = xa @ affine[:, :2].T + affine[:, 2]
-    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 0.005)
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 20, 0.02)
     lk = dict(winSize=(_odd(params.window_px * scale),) * 2, maxLevel=params.levels, criteria=criteria,
               flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     pa = xa.astype(np.float32).reshape(-1, 1, 2)
@@ -293,13 +293,13 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
             template = _sample(floats[s], positions[both, s][:, None] + grid[None])
             xu = positions[both, u].copy()
             for _ in range(params.refine_iterations):
-                where = xu[:, None] + np.einsum("nij,kj->nki", A, grid)
+                where = xu[:, None] + grid @ np.swapaxes(A, 1, 2)
                 patch = _sample(floats[u], where)
                 gx, gy = _sample(gradients[u][0], where), _sample(gradients[u][1], where)
                 shift, dA = _gauss_newton_step(patch, gx, gy, template, weights, grid)
                 xu += shift
                 A += dA
-            ncc = _ncc(_sample(floats[u], xu[:, None] + np.einsum("nij,kj->nki", A, grid)), template)
+            ncc = _ncc(_sample(floats[u], xu[:, None] + grid @ np.swapaxes(A, 1, 2)), template)
             good = (np.linalg.norm(xu - positions[both, u], axis=1) <= params.max_refine_px * scale) & (ncc >= params.min_ncc)
             out[both, u] = np.where(good[:, None], xu, np.nan)
     return out
@@ -315,8 +315,8 @@ def _local_affine(src, dst, at, k: int) -> np.ndarray:
     P, Q = src[idx], dst[idx]
     P = P - P.mean(axis=1, keepdims=True)
     Q = Q - Q.mean(axis=1, keepdims=True)
-    PtP = np.einsum("nki,nkj->nij", P, P) + 1e-6 * np.eye(2)
-    QtP = np.einsum("nki,nkj->nij", Q, P)
+    PtP = np.swapaxes(P, 1, 2) @ P + 1e-6 * np.eye(2)
+    QtP = np.swapaxes(Q, 1, 2) @ P
     return QtP @ np.linalg.inv(PtP)
 
 
@@ -335,7 +335,10 @@ def _gauss_newton_step(patch, gx, gy, template, weights, grid):
     ox, oy = grid[:, 0], grid[:, 1]
     J = np.stack([gx, gy, gx * ox, gx * oy, gy * ox, gy * oy, -template, -np.ones_like(template)], axis=-1)
     weighted = np.swapaxes(J * weights[:, None], 1, 2)
-    JtJ = weighted @ J + 1e-3 * np.diag([0, 0, 1, 1, 1, 1, 0, 0]) * np.trace(weighted @ J, axis1=1, axis2=2)[:, None, None] / 8 + 1e-6 * np.eye(8)
+    JtJ = weighted @ J
+    # a little damping of the four warp terms, so that faint texture cannot bend the warp
+    scale = np.trace(JtJ, axis1=1, axis2=2)[:, None, None] / 8
+    JtJ = JtJ + 1e-3 * scale * np.diag([0.0, 0, 1, 1, 1, 1, 0, 0]) + 1e-6 * np.eye(8)
     step = -np.linalg.solve(JtJ, weighted @ (patch - template)[..., None])[..., 0]
     return np.clip(step[:, :2], -1.0, 1.0), np.clip(step[:, 2:6], -0.05, 0.05).reshape(-1, 2, 2)
 
@@ -343,7 +346,7 @@ def _gauss_newton_step(patch, gx, gy, template, weights, grid):
 def _ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a = a - a.mean(axis=1, keepdims=True)
     b = b - b.mean(axis=1, keepdims=True)
-    return np.einsum("nk,nk->n", a, b) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-6)
+    return (a * b).sum(axis=1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-6)
 
 
 def _odd(size: float) -> int:
