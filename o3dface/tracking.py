@@ -44,7 +44,7 @@ class TrackingParams:
     `refine_neighbours` tracks, in a Gaussian window of `weight_sigma` x the half-window
     (the warp is affine only near the centre: measured 40° from the seed, the mean shift
     is 0.01 px at 0.25, 0.14 px at 0.5, 0.19 px at 0.7), at most `max_refine_px` from the
-    followed position. Corners down to 1e-4 of the strongest response and 4 px apart, in
+    followed position, `refine_iterations` Gauss-Newton steps. Corners down to 1e-4 of the strongest response and 4 px apart, in
     the S1 hull grown by 0.6: more points on weak skin texture (forehead, cheeks), where
     the deformation otherwise keeps the generic head's shape (the demo's face RMS against
     the scan, aligned by the cameras: 0.0117 with 3e-4, 6 px, 0.45; 0.0057 with these).
