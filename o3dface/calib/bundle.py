@@ -7,8 +7,8 @@ Levenberg-Marquardt with the analytic Jacobian of the pinhole projection, solved
 the Schur complement of the points' 3x3 blocks (the reduced system has one row per
 camera parameter: at most 3 + 6 x views), poses updated on the rotation manifold
 (R <- exp([dω]x) R). Measured on the sample (1,500 tracks, 9 views): the same minimum
-as scipy's sparse `least_squares` (focal to 1e-6) in a fraction of a second, where
-that took 27 s.
+as scipy's sparse `least_squares` with finite differences (the same focal length to
+1e-4 %), the calibration's three adjustments in 0.8 s where that took 4.5 s.
 
 Gauge: the reference view's pose is held (R = I, t = 0 in the frame of
 `selfcalib.to_reference_frame`), and the scale by holding the largest translation
