@@ -75,6 +75,20 @@ def test_table1_depth_errors_match_the_closed_form(result):
     assert result.table["eyes"] == pytest.approx(expected, rel=0.05)
 
 
+def test_table1_skips_rays_that_pass_through_a_hole_in_the_scan(result):
+    """A slot cut into the scan across the eye line (an opening a range scan does not see
+    into): rays through it reach the inside of the back of the sphere, 2r deeper, and
+    must be left out rather than counted as errors."""
+    scan = sphere(R_SCAN)
+    V, T = np.asarray(scan.vertices), np.asarray(scan.triangles)
+    c = V[T].mean(axis=1) / R_SCAN
+    scan.remove_triangles_by_mask((np.abs(c[:, 1] - 0.25) < 0.06) & (np.abs(c[:, 0]) < 0.35) & (c[:, 2] > 0))
+    holed = evaluate(sphere(R_MODEL), landmarks(R_SCAN), scan, landmarks(R_SCAN),
+                     params=EvaluationParams(samples=20_000, refine=False))
+    assert 0 < holed.table_counts["eyes"] < result.table_counts["eyes"]
+    assert holed.table["eyes"] == pytest.approx(result.table["eyes"], rel=0.1)
+
+
 def test_icp_refinement_flatters_the_error(result):
     """A front cap of a larger sphere, slid back, lies close to the smaller one:
     the rigid refinement hides most of the radius gap."""

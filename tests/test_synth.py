@@ -10,7 +10,8 @@ import pytest
 from o3dface.errors import InputError, OutputError
 from o3dface.io import read_cameras, read_features, read_image, read_landmarks, read_mesh
 from o3dface.render import RenderParams, raycast
-from o3dface.synth import SAMPLE_DIR, SynthParams, ict_subject, load_subject, make_dataset, visible_clicks
+from o3dface.synth import (SAMPLE_DIR, SynthParams, ict_subject, load_subject, make_dataset,
+                           range_scan_surface, visible_clicks)
 
 PROFILE = SynthParams(views=3, yaw_deg=90.0, size=(256, 256))
 
@@ -158,3 +159,16 @@ def test_bad_subjects_are_input_errors_naming_them(spec):
 def test_out_of_range_parameters_name_their_option(change, option):
     with pytest.raises(InputError, match=option):
         SynthParams(**change).check()
+
+
+def test_an_ict_scan_is_the_part_of_the_head_a_range_scanner_sees():
+    """The ICT scan keeps the outer surface and drops what no near-horizontal ray from
+    outside reaches (the inside of the mouth slit and the nostrils): a subset of the head's
+    facets, one manifold piece, and nothing more to drop when cut again."""
+    subject = ict_subject(3)
+    head_faces = {tuple(f) for f in np.sort(np.asarray(subject.mesh.vertices)[np.asarray(subject.mesh.triangles)].round(6).reshape(-1, 9), axis=1)}
+    scan_V, scan_T = np.asarray(subject.scan.vertices), np.asarray(subject.scan.triangles)
+    scan_faces = {tuple(f) for f in np.sort(scan_V[scan_T].round(6).reshape(-1, 9), axis=1)}
+    assert scan_faces <= head_faces and 0.8 * len(head_faces) < len(scan_faces) < len(head_faces)
+    assert subject.scan.is_edge_manifold() and subject.scan.is_vertex_manifold()
+    assert len(range_scan_surface(subject.scan).triangles) >= 0.995 * len(scan_T)
