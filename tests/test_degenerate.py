@@ -41,3 +41,13 @@ def test_collinear_points_are_refused():
     obs = Observations.from_arrays(views, tracks, np.vstack(xy))
     with pytest.raises(DegenerateInputError):
         calibrate(obs, (640, 640))
+
+
+def test_a_focal_length_the_views_do_not_pin_down_is_refused(capsys, tmp_path, sample):
+    """7 small views over ±30°: the self-calibration finds the focal length (0.2 % off), but
+    the bundle adjustment slides 47 % along the focal-depth valley; the two must agree."""
+    make_dataset(sample, tmp_path / "ds", SynthParams(views=7, yaw_deg=30, noise_px=0.5, size=(512, 512), seed=1))
+    assert main(["calibrate", str(tmp_path / "ds"), "--out", str(tmp_path / "out" / "cameras.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "moved the focal length" in err and "\n" not in err
+    assert not (tmp_path / "out").exists()

@@ -27,7 +27,11 @@ class CalibrationParams:
     between two views must exceed it (below, self-calibration is ill-posed);
     max_focal_std: largest accepted relative standard deviation of the focal length
     (Gauss-Newton estimate of the bundle adjustment); max_rmse_px: largest accepted
-    reprojection RMSE of the inliers. outlier_rounds: times the Euclidean bundle
+    reprojection RMSE of the inliers; max_focal_move: largest accepted relative change of
+    the focal length from the self-calibration to the bundle adjustment (two estimates
+    that must agree: measured 0.1-2.8 % on the sample and ICT heads; on 7 views of ±30° at
+    512², a bundle adjustment that slid 47 % along the focal-depth valley, with a 1.4 %
+    Gauss-Newton deviation, is refused by it). outlier_rounds: times the Euclidean bundle
     adjustment is repeated without the sightings whose error exceeds outlier_sigmas x
     the robust noise level (from the median error), and at least min_outlier_px: a
     few wrong sightings a few pixels off, left in, shift the cameras against the points
@@ -45,6 +49,7 @@ class CalibrationParams:
     min_rotation_deg: float = 5.0
     max_focal_std: float = 0.05
     max_rmse_px: float = 3.0
+    max_focal_move: float = 0.15
     outlier_rounds: int = 2
     max_tracks: int = 1500
     outlier_sigmas: float = 4.0
@@ -122,7 +127,7 @@ def calibrate(observations: Observations, image_size: tuple[int, int], *,
         result = bundle_adjust(result.K, result.R, result.t, points, obs.select(inliers),
                                reference, frame.scale, params.bundle)
     timings["bundle"], clock = time.perf_counter() - clock, time.perf_counter()
-    _check_result(result, frame, params)
+    _check_result(result, frame, params, metric.K[0, 0] * frame.scale)
     points, all_inliers, errors = _all_points(result, every, core, on_core, inliers,
                                               _outlier_threshold(result.errors, params) / frame.scale)
     timings["triangulation"] = time.perf_counter() - clock
@@ -154,8 +159,9 @@ def _check_counts(obs: Observations, params: CalibrationParams) -> None:
                                    "points are seen in two views or more")
 
 
-def _check_result(result, frame: ImageFrame, params: CalibrationParams) -> None:
-    """Refuse a bundle adjustment that diverged or left the focal length undetermined."""
+def _check_result(result, frame: ImageFrame, params: CalibrationParams, selfcalib_focal: float) -> None:
+    """Refuse a bundle adjustment that diverged, left the focal length undetermined, or
+    moved it far from the self-calibration's."""
     focal = result.K[0, 0] * frame.scale
     if not (focal > 0 and result.rmse <= params.max_rmse_px):
         raise DegenerateInputError("observations", f"the bundle adjustment did not converge "
@@ -166,6 +172,12 @@ def _check_result(result, frame: ImageFrame, params: CalibrationParams) -> None:
         raise DegenerateInputError("observations", f"the focal length is undetermined (±"
                                    f"{100 * focal_std:.0f}% at 1σ > {100 * params.max_focal_std:.0f}%):"
                                    " too little rotation or too few points")
+    move = focal / selfcalib_focal - 1
+    if not abs(move) <= params.max_focal_move:
+        raise DegenerateInputError("observations", f"the bundle adjustment moved the focal length from "
+                                   f"{selfcalib_focal:.0f} px (self-calibration) to {focal:.0f} px "
+                                   f"({100 * move:+.0f}%): the views do not pin it down (too little "
+                                   "rotation or too small images)")
 
 
 def _first_tracks(obs: Observations, limit: int) -> np.ndarray:
