@@ -24,7 +24,8 @@ from scipy.spatial import cKDTree
 from .errors import InputError
 from .io import Features
 from .tracking import (TrackingParams, TrackingReport, affine_prediction, consistent_disparity,
-                       epipolar_distance, face_mask, harris_corners, ncc_patches, track_points)
+                       epipolar_distance, face_mask, fundamental_magsac, harris_corners, ncc_patches,
+                       track_points)
 
 BASE_SIZE_PX = 1024.0
 
@@ -362,9 +363,9 @@ def _match_pair(corners, descriptors, s1_xy: list, i: int, j: int, params: Match
     predicted = a @ affine[:, :2].T + affine[:, 2]
     ia, ib = _candidates(predicted, b, params.search_px * scale)
     first = _mutual_best(ia, ib, descriptors[i], descriptors[j], params.min_ncc)
-    F, _ = cv2.findFundamentalMat(np.vstack([s1_a, a[first[:, 0]]]), np.vstack([s1_b, b[first[:, 1]]]),
-                                  cv2.USAC_MAGSAC, params.ransac_px * scale, 0.999, 10000)
-    if F is not None and F.shape == (3, 3):
+    F = fundamental_magsac(np.vstack([s1_a, a[first[:, 0]]]), np.vstack([s1_b, b[first[:, 1]]]),
+                           params.ransac_px * scale)
+    if F is not None:
         band = epipolar_distance(F, a[ia], b[ib]) <= params.band_px * scale
         ia, ib = ia[band], ib[band]
     matches = _mutual_best(ia, ib, descriptors[i], descriptors[j], params.min_ncc)

@@ -202,6 +202,16 @@ def affine_prediction(s1_a: dict, s1_b: dict) -> np.ndarray | None:
     return np.linalg.lstsq(np.hstack([a, np.ones((len(a), 1))]), b, rcond=None)[0].T
 
 
+def fundamental_magsac(a: np.ndarray, b: np.ndarray, threshold_px: float) -> np.ndarray | None:
+    """(3, 3) fundamental matrix from matched points a, b (n, 2) by OpenCV's MAGSAC, or
+    None when it finds none (OpenCV raises on some point sets instead of returning none)."""
+    try:
+        F, _ = cv2.findFundamentalMat(a, b, cv2.USAC_MAGSAC, threshold_px, 0.999, 10000)
+    except cv2.error:
+        return None
+    return F if F is not None and F.shape == (3, 3) else None
+
+
 def epipolar_distance(F: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
     """(m,) distance (pixels) of each xb from the epipolar line F xa."""
     lines = np.hstack([xa, np.ones((len(xa), 1))]) @ F.T
@@ -262,8 +272,8 @@ def _epipolar_inliers(xa, xb, s1_a, s1_b, params: TrackingParams, scale: float) 
         return np.zeros(len(xa), bool)
     a = np.vstack([np.array([s1_a[k] for k in shared], float).reshape(-1, 2), xa])
     b = np.vstack([np.array([s1_b[k] for k in shared], float).reshape(-1, 2), xb])
-    F, _ = cv2.findFundamentalMat(a, b, cv2.USAC_MAGSAC, params.ransac_px * scale, 0.999, 10000)
-    if F is None or F.shape != (3, 3):
+    F = fundamental_magsac(a, b, params.ransac_px * scale)
+    if F is None:
         return np.zeros(len(xa), bool)
     return epipolar_distance(F, xa, xb) <= params.band_px * scale
 

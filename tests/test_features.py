@@ -9,7 +9,7 @@ import pytest
 from o3dface.errors import InputError
 from o3dface.features import (ClickParams, TrackParams, Tracks, build_tracks, match_patch, match_points,
                               refine_clicks)
-from o3dface.tracking import TrackingReport, track_points
+from o3dface.tracking import TrackingReport, fundamental_magsac, track_points
 from o3dface.io import Features, read_cameras, read_features, read_image, read_landmarks, read_mesh
 from o3dface.synth import SynthParams, load_subject, make_dataset
 
@@ -187,3 +187,7 @@ def test_a_click_in_a_missing_view_is_an_input_error():
     features = _clicks({"chin": {"view_00.png": (10, 10), "view_07.png": (10, 10)}})
     with pytest.raises(InputError, match=r"features\.chin\.view_07\.png.*no such image"):
         refine_clicks(_two_views(), features)
+
+
+def test_a_point_set_with_no_fundamental_matrix_gives_none_not_an_opencv_error():
+    assert fundamental_magsac(np.zeros((10, 2)), np.zeros((10, 2)), 1.0) is None
