@@ -72,11 +72,11 @@ class TrackingParams:
 
     def check(self) -> None:
         if (self.max_corners < 1 or self.window_px < 5 or self.levels < 0 or self.patch_px < 3
-                or self.neighbours < 2 or self.refine_neighbours < 3 or min(
+                or self.neighbours < 2 or self.refine_neighbours < 3 or self.refine_iterations < 1 or min(
                     self.max_back_px, self.band_px, self.min_distance_px, self.weight_sigma, self.max_refine_px) <= 0):
             raise InputError("TrackingParams", "max_corners >= 1, window_px >= 5, levels >= 0, "
-                                               "patch_px >= 3, neighbours >= 2, refine_neighbours >= 3 and positive "
-                                               "distances are required")
+                                               "patch_px >= 3, neighbours >= 2, refine_neighbours >= 3, "
+                                               "refine_iterations >= 1 and positive distances are required")
 
 
 @dataclass(frozen=True)
