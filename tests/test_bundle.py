@@ -113,3 +113,17 @@ def test_points_seen_once_are_left_unreconstructed():
     assert np.isnan(calib.points[-1]).all() and np.isnan(calib.point_errors[-1])
     assert np.isfinite(calib.points[:-1]).all()
     assert calib.point_errors[:-1].max() < 1e-3
+
+
+def test_a_point_no_sighting_reaches_is_left_out_not_a_crash():
+    """After an outlier round a track can lose every sighting; the last one must not
+    shrink the point blocks (they are indexed by track)."""
+    scene = make_scene(SceneParams(noise_px=0.3), seed=7)
+    frame = ImageFrame.of(scene.image_size)
+    obs = scene.observations.with_xy(frame.normalise(scene.observations.xy))
+    R, t, points = to_reference_frame(scene.R, scene.t, scene.points, 4)
+    K = np.linalg.inv(frame.matrix) @ scene.K
+    unseen = np.vstack([points, points.mean(axis=0)])
+    result = bundle_adjust(K, R, t, unseen, obs, 4, frame.scale)
+    assert np.isnan(result.points[-1]).all() and np.isfinite(result.points[:-1]).all()
+    assert result.rmse < 0.5

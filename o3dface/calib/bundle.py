@@ -160,7 +160,7 @@ class _NormalEquations:
         Jc = cam[:, :, free.index]                         # (k, 2, c)
         Jp = dY @ state.R[obs.view]                        # (k, 2, 3)
         r = residual.reshape(-1, 2)
-        n_points = int(obs.track.max()) + 1 if len(obs.track) else 0
+        n_points = len(state.points)
         flat = Jc.reshape(-1, Jc.shape[2])
         self.n_intrinsic = free.n_intrinsic
         self.U, self.gc = flat.T @ flat, flat.T @ residual
