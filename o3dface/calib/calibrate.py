@@ -38,10 +38,10 @@ class CalibrationParams:
     (measured on the sample: the head 0.02 units out of place behind the cameras' arc).
     max_tracks: the calibration uses the first tracks, up to this many (number them in
     the order you trust them: `features.Tracks` puts S1 first, then S2 strongest corner
-    first); the others are triangulated with its cameras afterwards. Weak corners add
-    coverage for the deformation but bias the focal length (measured on the sample: +0.6 %
-    with corners down to 1e-4 of the strongest response, +0.1 % down to 3e-4), and the
-    bundle adjustments' cost grows with the tracks."""
+    first); the others are triangulated with its cameras afterwards. The bundle
+    adjustments' cost grows with the tracks, their accuracy slowly: measured on ict:2,
+    focal error +0.51 % with 1,500 of its 5,100 tracks, +0.12 % with all of them, in 2.5x
+    the time."""
     projective: ProjectiveParams = ProjectiveParams()
     selfcalib: SelfCalibParams = SelfCalibParams()
     bundle: BundleParams = BundleParams()
