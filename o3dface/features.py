@@ -23,9 +23,9 @@ from scipy.spatial import cKDTree
 
 from .errors import InputError
 from .io import Features
-from .tracking import (TrackingParams, TrackingReport, affine_prediction, consistent_disparity,
-                       epipolar_distance, face_mask, fundamental_magsac, harris_corners, ncc_patches,
-                       track_points)
+from .tracking import (TrackingParams, TrackingReport, affine_prediction, clicks_by_view, consistent_disparity,
+                       epipolar_distance, equalised, face_mask, fundamental_magsac, harris_corners,
+                       ncc_patches, shared_clicks, track_points)
 
 BASE_SIZE_PX = 1024.0
 
@@ -205,16 +205,11 @@ def refine_clicks_report(images: dict, features: Features, *,
     return Features(features.size, points), ClickReport(np.concatenate(moved), low)
 
 
-def follow_points(images: dict, s1: Features, *, params: TrackingParams = TrackingParams()) -> Tracks:
-    """S2 tracks (labels None) from corners followed from view to view (`tracking`)."""
-    return follow_points_report(images, s1, params=params)[0]
-
-
 def follow_points_report(images: dict, s1: Features, *,
                          params: TrackingParams = TrackingParams()) -> tuple[Tracks, TrackingReport]:
     names, grey = check_inputs(images, s1)
-    s1_xy = [{label: pv[name] for label, pv in s1.points.items() if name in pv} for name in names]
-    positions, report = track_points([grey[n] for n in names], s1_xy, params, scale=max(s1.size) / BASE_SIZE_PX)
+    positions, report = track_points([grey[n] for n in names], clicks_by_view(s1, names), params,
+                                     scale=max(s1.size) / BASE_SIZE_PX)
     track, view = np.nonzero(np.isfinite(positions[:, :, 0]))
     tracks = Tracks(view.astype(np.int64), track.astype(np.int64), positions[track, view],
                     [None] * len(positions), names)
@@ -231,11 +226,8 @@ def match_points_report(images: dict, s1: Features, *,
     params.check()
     names, grey = check_inputs(images, s1)
     scale = max(s1.size) / BASE_SIZE_PX
-    grey = [grey[n] for n in names]
-    if params.clahe > 0:
-        clahe = cv2.createCLAHE(clipLimit=params.clahe, tileGridSize=(8, 8))
-        grey = [clahe.apply(np.uint8(g)).astype(np.float32) for g in grey]
-    s1_xy = [{label: pv[name] for label, pv in s1.points.items() if name in pv} for name in names]
+    grey = equalised([grey[n] for n in names], params.clahe)
+    s1_xy = clicks_by_view(s1, names)
     corners = [harris_corners(g, face_mask(g.shape, xy, params.margin), params, scale)
                for g, xy in zip(grey, s1_xy)]
     patch = _odd(params.patch_px * scale)
@@ -353,11 +345,9 @@ def _match_pair(corners, descriptors, s1_xy: list, i: int, j: int, params: Match
     mutual NCC matches near the affine prediction from S1; then F (MAGSAC) from them and
     S1, and a second matching restricted to the epipolar band; then disparity consistency."""
     a, b = corners[i], corners[j]
-    shared = sorted(set(s1_xy[i]) & set(s1_xy[j]))
-    s1_a = np.array([s1_xy[i][label] for label in shared]).reshape(-1, 2)
-    s1_b = np.array([s1_xy[j][label] for label in shared]).reshape(-1, 2)
+    s1_a, s1_b = shared_clicks(s1_xy[i], s1_xy[j])
     stats = {"candidates": 0, "mutual": 0, "consistent": 0}
-    if len(a) == 0 or len(b) == 0 or len(shared) < 3:
+    if len(a) == 0 or len(b) == 0 or len(s1_a) < 3:
         return np.zeros((0, 2), int), stats
     affine = affine_prediction(s1_xy[i], s1_xy[j])
     predicted = a @ affine[:, :2].T + affine[:, 2]

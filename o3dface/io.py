@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from .errors import ImageError, InputError, MeshError, OutputError, SchemaError
+from .errors import ImageError, MeshError, OutputError, SchemaError
 from .labels import LABELS
 
 

@@ -102,7 +102,7 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
     from the middle outwards: each seeds the corners not already near a track's sighting
     there and follows them towards both ends of the turn."""
     params.check()
-    images = _prepared(grey, params.clahe)
+    images = equalised(grey, params.clahe)
     masks = [face_mask(g.shape, xy, params.margin) for g, xy in zip(grey, s1_xy)]
     n = len(images)
     positions, seeds, strength = np.full((0, n, 2), np.nan), np.zeros(0, np.int64), np.zeros(0)
@@ -189,16 +189,35 @@ def consistent_disparity(xa: np.ndarray, xb: np.ndarray, params, scale: float) -
     return np.linalg.norm(shift - median, axis=1) <= params.disparity_px * scale
 
 
+def clicks_by_view(s1, names: list) -> list[dict]:
+    """Per view name, {label: (2,) pixels} of the S1 points (`io.Features`) it holds."""
+    return [{label: pv[name] for label, pv in s1.points.items() if name in pv} for name in names]
+
+
+def shared_clicks(s1_a: dict, s1_b: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(k, 2), (k, 2): the S1 points two views both hold, in label order."""
+    shared = sorted(set(s1_a) & set(s1_b))
+    return (np.array([s1_a[k] for k in shared], float).reshape(-1, 2),
+            np.array([s1_b[k] for k in shared], float).reshape(-1, 2))
+
+
+def equalised(grey: list, clahe: float) -> list:
+    """uint8 grey images, CLAHE-equalised when clahe > 0 (Lucas-Kanade takes 8-bit)."""
+    images = [np.clip(np.rint(g), 0, 255).astype(np.uint8) for g in grey]
+    if clahe > 0:
+        equaliser = cv2.createCLAHE(clipLimit=clahe, tileGridSize=(8, 8))
+        images = [equaliser.apply(g) for g in images]
+    return images
+
+
 def affine_prediction(s1_a: dict, s1_b: dict) -> np.ndarray | None:
     """(2, 3) affine map from view a to view b, the least-squares fit to the S1 points both
     hold, or None with fewer than three. (Every S1 point is a labelled click, so no robust
     fit is needed; a least-median fit to nine points can fit five exactly and miss the
     other four by a hundred pixels.)"""
-    shared = sorted(set(s1_a) & set(s1_b))
-    if len(shared) < 3:
+    a, b = shared_clicks(s1_a, s1_b)
+    if len(a) < 3:
         return None
-    a = np.array([s1_a[k] for k in shared], float)
-    b = np.array([s1_b[k] for k in shared], float)
     return np.linalg.lstsq(np.hstack([a, np.ones((len(a), 1))]), b, rcond=None)[0].T
 
 
@@ -227,15 +246,6 @@ def _relative_response(image: np.ndarray, corners: np.ndarray, params: TrackingP
     col = np.clip(np.rint(corners[:, 0]).astype(int), 0, w - 1)
     row = np.clip(np.rint(corners[:, 1]).astype(int), 0, h - 1)
     return response[row, col] / max(float(response.max()), 1e-12)
-
-
-def _prepared(grey: list, clahe: float) -> list:
-    """uint8 grey images, CLAHE-equalised when clahe > 0 (Lucas-Kanade takes 8-bit)."""
-    images = [np.clip(np.rint(g), 0, 255).astype(np.uint8) for g in grey]
-    if clahe > 0:
-        equaliser = cv2.createCLAHE(clipLimit=clahe, tileGridSize=(8, 8))
-        images = [equaliser.apply(g) for g in images]
-    return images
 
 
 def _step(image_a, image_b, xa, s1_a, s1_b, mask_b, params: TrackingParams, scale: float):
@@ -267,12 +277,10 @@ def _step(image_a, image_b, xa, s1_a, s1_b, mask_b, params: TrackingParams, scal
 
 def _epipolar_inliers(xa, xb, s1_a, s1_b, params: TrackingParams, scale: float) -> np.ndarray:
     """(m,) bool: within band_px of the epipolar line of F fitted (MAGSAC) to S1 and the steps."""
-    shared = sorted(set(s1_a) & set(s1_b))
-    if len(xa) + len(shared) < 8:
+    clicks_a, clicks_b = shared_clicks(s1_a, s1_b)
+    if len(xa) + len(clicks_a) < 8:
         return np.zeros(len(xa), bool)
-    a = np.vstack([np.array([s1_a[k] for k in shared], float).reshape(-1, 2), xa])
-    b = np.vstack([np.array([s1_b[k] for k in shared], float).reshape(-1, 2), xb])
-    F = fundamental_magsac(a, b, params.ransac_px * scale)
+    F = fundamental_magsac(np.vstack([clicks_a, xa]), np.vstack([clicks_b, xb]), params.ransac_px * scale)
     if F is None:
         return np.zeros(len(xa), bool)
     return epipolar_distance(F, xa, xb) <= params.band_px * scale

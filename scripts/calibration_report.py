@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from o3dface.calib.calibrate import calibrate
+from o3dface.cli import parse_size
 from o3dface.errors import InputError
 from o3dface.features import build_tracks
 from o3dface.pipeline import ReconstructParams
@@ -34,7 +35,7 @@ COLUMNS = ("seed", "focal_err_pct", "rot_err_deg", "s1_rmse_px", "s2_points", "t
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    size = _size(args.size)
+    size = parse_size(args.size)
     with tempfile.TemporaryDirectory(prefix="calibration-report-") as tmp:
         for spec in args.subjects:
             subject = load_subject(spec)
@@ -99,14 +100,6 @@ def _print_summary(rows: list) -> None:
 
 def _cell(value) -> str:
     return f"{value:>13d}" if isinstance(value, (int, np.integer)) else f"{value:>13.3f}"
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise InputError("--size", f"expected WxH, e.g. 1024x1024, got {text!r}") from None
-    return w, h
 
 
 def _parser() -> argparse.ArgumentParser:

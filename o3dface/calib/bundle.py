@@ -61,14 +61,15 @@ def bundle_adjust(K, R, t, points, obs: Observations, reference: int, unit_px: f
     free = _free_columns(len(R), reference, t, 3 if params.free_principal_point else 1)
     residual = state.residuals(obs)
     cost, damping, steps = float(residual @ residual), 1e-3, 0
+    system = _NormalEquations(state, obs, residual, free)  # always linearised at `state`
     for steps in range(1, params.max_evaluations + 1):
-        system = _NormalEquations(state, obs, residual, free)
         trial = state.moved(*system.solve(damping), free)
         trial_residual = trial.residuals(obs)
         trial_cost = float(trial_residual @ trial_residual)
         if trial_cost < cost:
             converged = cost - trial_cost < params.tolerance * cost
             state, residual, cost, damping = trial, trial_residual, trial_cost, max(damping / 10, 1e-12)
+            system = _NormalEquations(state, obs, residual, free)
             if converged:
                 break
         else:
@@ -76,9 +77,9 @@ def bundle_adjust(K, R, t, points, obs: Observations, reference: int, unit_px: f
             if damping > 1e8:
                 break
     errors = np.linalg.norm(residual.reshape(-1, 2), axis=1) * unit_px
-    sigma2 = cost / max(len(residual) - int(free.sum()) - 3 * len(np.unique(obs.track)), 1)
+    sigma2 = cost / max(len(residual) - len(free.index) - 3 * len(np.unique(obs.track)), 1)
     std = np.full(3, np.nan)
-    std[:free.n_intrinsic] = _NormalEquations(state, obs, residual, free).intrinsic_std(sigma2) * unit_px
+    std[:free.n_intrinsic] = system.intrinsic_std(sigma2) * unit_px
     known = np.zeros(len(points), bool)
     known[obs.track] = True
     out_points = np.where(known[:, None], state.points, np.nan)
@@ -121,12 +122,7 @@ class _Columns:
 
     def __init__(self, n_views: int, n_intrinsic: int, held: np.ndarray):
         self.n_intrinsic, self.n_total = n_intrinsic, n_intrinsic + 6 * n_views
-        self.mask = np.ones(self.n_total, bool)
-        self.mask[held] = False
-        self.index = np.flatnonzero(self.mask)
-
-    def sum(self) -> int:
-        return len(self.index)
+        self.index = np.setdiff1d(np.arange(self.n_total), held)
 
 
 def _free_columns(n_views: int, reference: int, t: np.ndarray, n_intrinsic: int) -> _Columns:
