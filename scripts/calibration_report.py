@@ -35,7 +35,11 @@ COLUMNS = ("seed", "focal_err_pct", "rot_err_deg", "s1_rmse_px", "s2_points", "t
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    size = parse_size(args.size)
+    try:
+        size = parse_size(args.size)
+    except InputError as error:
+        print(f"calibration_report: error: {error}", file=sys.stderr)
+        return 2
     with tempfile.TemporaryDirectory(prefix="calibration-report-") as tmp:
         for spec in args.subjects:
             subject = load_subject(spec)
