@@ -92,11 +92,12 @@ def evaluate(model: o3d.geometry.TriangleMesh, model_landmarks: dict[str, np.nda
     lm = {k: np.asarray(v, float) * norm for k, v in scan_landmarks.items()}
     model_n = make_mesh(model_v, np.asarray(model.triangles))
     scan_n = make_mesh(scan_v, np.asarray(scan.triangles))
-    table, counts = depth_errors(model_n, scan_n, lm)
+    model_scene, scan_scene = mesh_scene(model_n), mesh_scene(scan_n)  # each built once: the scan's is costly
+    table, counts = depth_errors(model_n, scan_n, lm, model_scene, scan_scene)
     centre, radius = face_region(lm, params.face_radius)
-    s2m = _face_distances(scan_n, model_n, centre, radius, params)
-    m2s = _face_distances(model_n, scan_n, centre, radius, params)
-    vertex_err = mesh_scene(scan_n).compute_distance(float_tensor(model_v)).numpy().astype(float)
+    s2m = _face_distances(scan_n, model_scene, centre, radius, params)
+    m2s = _face_distances(model_n, scan_scene, centre, radius, params)
+    vertex_err = scan_scene.compute_distance(float_tensor(model_v)).numpy().astype(float)
     return Evaluation(table, counts, DistanceStats.of(s2m), DistanceStats.of(m2s),
                       float(max(s2m.max(), m2s.max())), alignment, norm, vertex_err)
 
@@ -145,19 +146,24 @@ def align(model, model_landmarks, scan, scan_landmarks, params: EvaluationParams
     return Similarity.from_matrix(icp.transformation).compose(sim)
 
 
-def depth_errors(model, scan, landmarks) -> tuple[dict[str, float], dict[str, int]]:
+def depth_errors(model, scan, landmarks, model_scene, scan_scene) -> tuple[dict[str, float], dict[str, int]]:
     """The paper's protocol: test points at 1/4, 1/2, 3/4 of the lines joining labelled
-    points; at each (x, y) compare the z of model and scan (rays cast along -z);
-    mean |dz| per region. Normalised meshes and landmarks."""
-    table, counts = {}, {}
+    points; at each (x, y) compare the z of model and scan (rays cast along -z, all
+    regions' points at once, through each mesh's RaycastingScene); mean |dz| per region.
+    Normalised meshes and landmarks."""
+    regions, points = [], []
     for region, pairs in _region_pairs(landmarks).items():
-        a = np.array([landmarks[p] for p, _ in pairs])
-        b = np.array([landmarks[q] for _, q in pairs])
-        points = (a[:, None] + np.array([0.25, 0.5, 0.75])[None, :, None] * (b - a)[:, None]).reshape(-1, 3)
-        dz = _front_depth(model, points) - _front_depth(scan, points)
-        dz = dz[np.isfinite(dz)]
-        table[region] = float(np.abs(dz).mean()) if len(dz) else float("nan")
-        counts[region] = int(len(dz))
+        a = np.array([landmarks[p] for p, _ in pairs]).reshape(-1, 3)
+        b = np.array([landmarks[q] for _, q in pairs]).reshape(-1, 3)
+        points.append((a[:, None] + np.array([0.25, 0.5, 0.75])[None, :, None] * (b - a)[:, None]).reshape(-1, 3))
+        regions += [region] * len(points[-1])
+    points, regions = np.concatenate(points), np.array(regions)
+    dz = _front_depth(model, model_scene, points) - _front_depth(scan, scan_scene, points)
+    table, counts = {}, {}
+    for region in REGIONS:
+        found = dz[(regions == region) & np.isfinite(dz)]
+        table[region] = float(np.abs(found).mean()) if len(found) else float("nan")
+        counts[region] = int(len(found))
     return table, counts
 
 
@@ -168,21 +174,21 @@ def _region_pairs(landmarks) -> dict[str, list[tuple[str, str]]]:
             "cheeks": [pair for pair in _CHEEKS if set(pair) <= have]}
 
 
-def _front_depth(mesh, points: np.ndarray) -> np.ndarray:
+def _front_depth(mesh, scene, points: np.ndarray) -> np.ndarray:
     """z of the first surface hit by a ray cast along -z through each point's (x, y); nan on
     a miss, or where the first facet hit faces away (-z): the ray went through a hole, such
     as an eye or mouth opening a range scan does not see into."""
     top = np.asarray(mesh.vertices)[:, 2].max() + 1.0
     rays = np.hstack([points[:, :2], np.full((len(points), 1), top), np.tile([0.0, 0.0, -1.0], (len(points), 1))])
-    hit = mesh_scene(mesh).cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
+    hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
     t = hit["t_hit"].numpy().astype(float)
     facing = hit["primitive_normals"].numpy()[:, 2] > 0
     return np.where(np.isfinite(t) & facing, top - t, np.nan)
 
 
-def _face_distances(sampled, target, centre, radius, params) -> np.ndarray:
+def _face_distances(sampled, target_scene, centre, radius, params) -> np.ndarray:
     points = np.asarray(_face_cloud(sampled, centre, radius, params.samples, params.seed).points)
-    return mesh_scene(target).compute_distance(float_tensor(points)).numpy().astype(float)
+    return target_scene.compute_distance(float_tensor(points)).numpy().astype(float)
 
 
 def _face_cloud(mesh, centre, radius, n, seed) -> o3d.geometry.PointCloud:
