@@ -2,15 +2,17 @@
 PYTHON  ?= python3
 VENV    := .venv
 PY      := $(VENV)/bin/python
-APT_PKGS := libusb-1.0-0 libgl1 libegl1 libgomp1 libvulkan1 mesa-vulkan-drivers
+APT_PKGS := libusb-1.0-0 libgl1 libegl1 libgomp1 libvulkan1 mesa-vulkan-drivers chromium
+GLTF_VALIDATOR := gltf-validator@2.0.0-dev.3.10
 DEMO_OUT ?= demo_out
 
-.PHONY: setup system-deps demo test bench clean
+.PHONY: setup system-deps node-deps demo test bench clean
 .DEFAULT_GOAL := demo
 
 setup: system-deps $(VENV)/.installed
 
-# Debian libraries Open3D needs (and Mesa's CPU Vulkan driver for offscreen rendering).
+# Debian libraries Open3D needs (and Mesa's CPU Vulkan driver for offscreen rendering);
+# chromium for the report's browser test.
 system-deps:
 	@missing=$$(for p in $(APT_PKGS); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
 	if [ -n "$$missing" ]; then \
@@ -25,10 +27,17 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e '.[test,bench]'
 	@touch $@
 
+# npm packages the tests use (the Khronos glTF validator), into the git-ignored .cache/.
+node-deps:
+	@if command -v npm >/dev/null 2>&1 && [ ! -d .cache/node_modules/gltf-validator ]; then \
+	  echo "installing $(GLTF_VALIDATOR) into .cache/node_modules"; \
+	  npm install --no-audit --no-fund --silent --prefix .cache $(GLTF_VALIDATOR); \
+	fi
+
 demo: setup
 	$(VENV)/bin/o3dface demo --out $(DEMO_OUT)
 
-test: setup
+test: setup node-deps
 	$(PY) -m pytest -q
 
 bench: setup

@@ -21,6 +21,7 @@ import numpy as np
 import open3d as o3d
 
 from .calib.calibrate import CalibrationParams, calibrate
+from .calib.observations import Observations
 from .deform import DeformParams, deform
 from .errors import DegenerateInputError, InputError
 from .features import MatchParams, TrackParams, build_tracks
@@ -57,7 +58,9 @@ class ReconstructParams:
 class Result:
     """A reconstruction, in its own metric frame (the one `cameras` describes): `mesh`
     textured, `s1` label -> (3,), `s2` (n, 3), `landmarks` the mesh's labelled vertices,
-    `head_frame` head frame -> this frame, `report` per stage."""
+    `head_frame` head frame -> this frame, `report` per stage; `sightings` the inlying
+    image points of S1 and S2 (`view` index into `cameras.views`, `track` index into S1's
+    values then S2's rows, `xy` pixels); `photos` name -> (h, w, 3) uint8, the input."""
     mesh: o3d.geometry.TriangleMesh
     cameras: Cameras
     s1: dict[str, np.ndarray]
@@ -65,6 +68,8 @@ class Result:
     landmarks: dict[str, np.ndarray]
     head_frame: Similarity
     report: dict
+    sightings: Observations | None = None
+    photos: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def reconstruct(images, features, generic: str | None = None, *,
@@ -87,7 +92,7 @@ def reconstruct(images, features, generic: str | None = None, *,
                       lambda: calibrate(tracks.observations(), _size(photos), params=params.calibration),
                       lambda c: f"K f={c.K[0, 0]:.1f} px, RMSE {c.rmse:.2f} px, {c.report.n_points} points")
     cameras = calibrated_cameras(calibration, tracks.views, _size(photos))
-    s1, s2 = _points(calibration, tracks, params.max_point_error_px)
+    s1, s2, sightings = _points(calibration, tracks, params.max_point_error_px)
     deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px),
                    lambda: _deform(generic_head, s1, s2, params.deform), _describe_deformation)
     vertices, triangles, deform_report = deformed
@@ -99,7 +104,8 @@ def reconstruct(images, features, generic: str | None = None, *,
               "calibration_rmse_px": calibration.rmse, "s1_points": len(s1), "s2_points": len(s2),
               "deformation": deform_report.summary(), "texture": texture_report}
     landmarks = {k: vertices[i] for k, i in deform_report.labels.items()}
-    return Result(_textured_mesh(textured), cameras, s1, s2, landmarks, deform_report.head_frame, report)
+    return Result(_textured_mesh(textured), cameras, s1, s2, landmarks, deform_report.head_frame, report,
+                  sightings, photos)
 
 
 def load_images(images) -> dict[str, np.ndarray]:
@@ -152,8 +158,9 @@ def calibrated_cameras(calibration, views: list[str], size) -> Cameras:
     return Cameras(size, calibration.K, {v: View(calibration.R[i], calibration.t[i]) for i, v in enumerate(views)}, extra)
 
 
-def _points(calibration, tracks, max_error_px: float) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """S1 label -> (3,) and S2 (n, 3) from the calibrated tracks, S2 filtered by error."""
+def _points(calibration, tracks, max_error_px: float) -> tuple[dict[str, np.ndarray], np.ndarray, Observations]:
+    """S1 label -> (3,) and S2 (n, 3) from the calibrated tracks, S2 filtered by error, and
+    the inlying sightings of those points (track: index into S1 then S2)."""
     X, err = calibration.points, calibration.point_errors
     ok = np.isfinite(X).all(axis=1)
     s1 = {label: X[i] for i, label in enumerate(tracks.labels) if label is not None and ok[i]}
@@ -161,7 +168,12 @@ def _points(calibration, tracks, max_error_px: float) -> tuple[dict[str, np.ndar
     keep = unlabelled & ok & (np.nan_to_num(err, nan=np.inf) <= max_error_px)
     if len(s1) < 4:
         raise DegenerateInputError("features", f"only {len(s1)} labelled points were reconstructed; need 4")
-    return s1, X[keep]
+    labelled = np.array([label is not None for label in tracks.labels]) & ok
+    index = np.full(len(X), -1)
+    index[labelled], index[keep] = np.arange(len(s1)), len(s1) + np.arange(int(keep.sum()))
+    seen = tracks.observations()
+    used = calibration.inliers & (index[seen.track] >= 0)
+    return s1, X[keep], Observations(seen.view[used], index[seen.track[used]], seen.xy[used])
 
 
 def _deform(generic, s1, s2, params):
@@ -247,7 +259,8 @@ def write_outputs(result: Result, out: Path, protect=(), snapshot_size: int = 48
     """Write every output of DESIGN.md into `out`, atomically, in the reconstruction's
     frame: head.obj (+ .mtl, _texture.png), head.ply, head.glb, cameras.json,
     points_s1.ply, points_s2.ply, landmarks.json (the labelled vertices), report.json,
-    snapshots/ (front, three-quarter, profile, textured and plain, in the head frame)."""
+    snapshots/ (front, three-quarter, profile, textured and plain, in the head frame),
+    colmap/ (the calibration and the S1 and S2 tracks as a COLMAP text model)."""
     from .figures import view_row
     from .io import (Landmarks, jsonable, remove_stale_temporaries, write_cameras, write_image, write_json,
                      write_landmarks, write_mesh, write_point_cloud)
@@ -270,4 +283,11 @@ def write_outputs(result: Result, out: Path, protect=(), snapshot_size: int = 48
         written[f"snapshot_{name}"] = write_image(out / "snapshots" / f"{name}.png",
                                                   view_row(mesh, centre, radius, snapshot_size), protect)
     written["report"] = write_json(out / "report.json", jsonable(result.report), protect)
+    if result.sightings is not None:
+        from .colmap_text import COLMAP_FILES, write_colmap_text
+        remove_stale_temporaries(out / "colmap", COLMAP_FILES)
+        points = np.vstack([np.array(list(result.s1.values())).reshape(-1, 3), result.s2.reshape(-1, 3)])
+        for name, path in write_colmap_text(out / "colmap", result.cameras, points, result.sightings,
+                                            len(result.s1), protect).items():
+            written[f"colmap_{name}"] = path
     return written
