@@ -92,7 +92,8 @@ def add_reconstruct(commands) -> None:
     p = commands.add_parser("reconstruct", help="a textured head from uncalibrated photographs",
                             description="Self-calibrate the camera from the photographs in DIR (or DIR/images), "
                                         "reconstruct S1 and S2, deform the generic head and texture it; write "
-                                        "head.obj/.ply/.glb, cameras.json, points, report.json and snapshots.")
+                                        "head.obj/.ply/.glb, cameras.json, points, report.json, report.html, "
+                                        "colmap/ and snapshots.")
     p.add_argument("dir", type=Path, help="folder of photographs (or holding images/)")
     p.add_argument("--features", type=Path, help="features.json with the clicks (default: DIR/features.json)")
     p.add_argument("--generic", default="dense", help="generic head: coarse, dense or a mesh path (default: dense)")
@@ -183,7 +184,7 @@ def add_evaluate(commands) -> None:
                             description="Align MODEL to the scan (similarity from the labelled points, then a "
                                         "rigid ICP on the face region, which flatters the error), normalise to "
                                         "head height 2, and write Table 1's depth errors, surface distances, a "
-                                        "heat map, a histogram and a model-beside-scan sheet into --out.")
+                                        "heat map, a histogram, a model-beside-scan sheet and report.html into --out.")
     p.add_argument("model", type=Path, help="the model mesh (e.g. OUT/head.ply of reconstruct)")
     p.add_argument("--model-landmarks", type=Path, help="the model's landmarks.json (default: beside MODEL)")
     p.add_argument("--scan", required=True, type=Path, help="the ground-truth scan mesh")
@@ -209,7 +210,11 @@ def _evaluate(model_path: Path, model_landmarks: Path, scan_path: Path, scan_lan
     model_lm, scan_lm = read_landmarks(model_landmarks), read_landmarks(scan_landmarks)
     result = evaluate(model, model_lm.points, scan, scan_lm.points, scan_lm.head_height)
     protect = (model_path, model_landmarks, scan_path, scan_landmarks)
-    return result, write_evaluation(result, model, scan, scan_lm.points, out, protect)
+    pictures = write_evaluation(result, model, scan, scan_lm.points, out, protect)
+    from .report import evaluation_page, write_subject_report
+    page = evaluation_page(result, model, model_lm.points, pictures, title=f"o3dface evaluation of {model_path}")
+    pictures["report"] = write_subject_report(out / "report.html", page, protect)
+    return result, pictures
 
 
 def say(message: str) -> None:

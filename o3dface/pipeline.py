@@ -35,7 +35,7 @@ from .transforms import Similarity
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 STAGES = ("features", "calibration", "deformation", "texture")
 OUTPUT_NAMES = ("head.obj", "head.mtl", "head_texture.png", "head.ply", "head.glb", "cameras.json",
-                "points_s1.ply", "points_s2.ply", "landmarks.json", "report.json")
+                "points_s1.ply", "points_s2.ply", "landmarks.json", "report.json", "report.html")
 
 
 @dataclass(frozen=True)
@@ -260,7 +260,8 @@ def write_outputs(result: Result, out: Path, protect=(), snapshot_size: int = 48
     frame: head.obj (+ .mtl, _texture.png), head.ply, head.glb, cameras.json,
     points_s1.ply, points_s2.ply, landmarks.json (the labelled vertices), report.json,
     snapshots/ (front, three-quarter, profile, textured and plain, in the head frame),
-    colmap/ (the calibration and the S1 and S2 tracks as a COLMAP text model)."""
+    colmap/ (the calibration and the S1 and S2 tracks as a COLMAP text model), report.html
+    (the browser report: 3D view, photo overlays, calibration, stages)."""
     from .figures import view_row
     from .io import (Landmarks, jsonable, remove_stale_temporaries, write_cameras, write_image, write_json,
                      write_landmarks, write_mesh, write_point_cloud)
@@ -290,4 +291,6 @@ def write_outputs(result: Result, out: Path, protect=(), snapshot_size: int = 48
         for name, path in write_colmap_text(out / "colmap", result.cameras, points, result.sightings,
                                             len(result.s1), protect).items():
             written[f"colmap_{name}"] = path
+    from .report import reconstruction_page, write_subject_report
+    written["report_html"] = write_subject_report(out / "report.html", reconstruction_page(result), protect)
     return written

@@ -1,0 +1,127 @@
+"""Each photo with the model's outline and the S1 points re-projected over it, so a reader
+sees at once whether the calibration fits: the outline is the silhouette of the model ray
+cast with the calibrated camera (`raycasting`) at the overlay's resolution, S1's reconstructed points are circles,
+the measured (clicked and refined) S1 positions crosses. With radial distortion the
+outline and the points are distorted as the camera distorts them (`colmap_text.project_camera`).
+Photos are downscaled to keep the page small.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from ..colmap_text import project_camera
+from ..errors import InputError
+from ..io import Cameras
+from ..raycasting import mesh_scene
+from ..render import extrinsic_matrix
+
+OUTLINE, REPROJECTED, MEASURED = (60, 220, 60), (235, 40, 40), (255, 230, 0)  # RGB
+
+
+@dataclass(frozen=True)
+class OverlayParams:
+    """max_side: the overlay's longest side in pixels; jpeg_quality: 0-100."""
+    max_side: int = 480
+    jpeg_quality: int = 85
+
+    def check(self) -> None:
+        if not 32 <= self.max_side <= 4096:
+            raise InputError("OverlayParams.max_side", f"must be between 32 and 4096 pixels, got {self.max_side}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise InputError("OverlayParams.jpeg_quality", f"must be between 1 and 100, got {self.jpeg_quality}")
+
+
+@dataclass(frozen=True)
+class Overlay:
+    """One view's overlay: `jpeg` bytes, `rms_px` the S1 re-projection error in the
+    photo's own pixels (NaN when no S1 point was measured in it), `size` (w, h) of the JPEG."""
+    view: str
+    jpeg: bytes
+    rms_px: float
+    size: tuple[int, int]
+
+
+def overlays(mesh: o3d.geometry.TriangleMesh, cameras: Cameras, photos: dict[str, np.ndarray],
+             s1: np.ndarray, measured: dict[str, tuple[np.ndarray, np.ndarray]],
+             params: OverlayParams = OverlayParams()) -> list[Overlay]:
+    """One Overlay per calibrated view that has a photo. s1 (n, 3) reconstructed S1 points;
+    measured: view -> (indices into s1 (k,), their measured pixels (k, 2))."""
+    params.check()
+    scene = mesh_scene(mesh)
+    none = (np.zeros(0, int), np.zeros((0, 2)))
+    return [overlay(scene, cameras, name, photos[name], s1, *measured.get(name, none), params=params)
+            for name in cameras.views if name in photos]
+
+
+def overlay(scene: o3d.t.geometry.RaycastingScene, cameras: Cameras, view: str, photo: np.ndarray, s1: np.ndarray,
+            index: np.ndarray, measured: np.ndarray, params: OverlayParams = OverlayParams()) -> Overlay:
+    """The overlay of `view` (see `overlays`); `scene` holds the model (`raycasting.mesh_scene`)."""
+    h, w = photo.shape[:2]
+    if (w, h) != tuple(cameras.size):
+        raise InputError(view, f"photo is {w}x{h} but the calibration is {cameras.size[0]}x{cameras.size[1]}")
+    scale = min(1.0, params.max_side / max(w, h))
+    small = (max(1, round(w * scale)), max(1, round(h * scale)))
+    image = cv2.resize(photo, small, interpolation=cv2.INTER_AREA) if scale < 1.0 else photo.copy()
+    pose = cameras.views[view]
+
+    def to_small(xy):  # pixel centres at integers in both images
+        return (np.asarray(xy, float) + 0.5) * scale - 0.5
+
+    outline = [to_small(c) for c in silhouette_contours(scene, cameras, view, small)]
+    cv2.polylines(image, [np.rint(c * 16).astype(np.int32) for c in outline], True, OUTLINE, 1, cv2.LINE_AA, shift=4)
+    projected = project_camera(cameras, np.asarray(s1, float).reshape(-1, 3) @ pose.R.T + pose.t)
+    _circles(image, to_small(projected), 4.0, REPROJECTED)
+    _crosses(image, to_small(measured), 4.0, MEASURED)
+    error = np.linalg.norm(projected[index] - measured, axis=1) if len(index) else np.zeros(0)
+    rms = float(np.sqrt(np.mean(error ** 2))) if len(error) else float("nan")
+    return Overlay(view, jpeg(image, max(small), params.jpeg_quality), rms, small)
+
+
+def silhouette_contours(scene: o3d.t.geometry.RaycastingScene, cameras: Cameras, view: str,
+                        size: tuple[int, int]) -> list[np.ndarray]:
+    """The outline of the model in `scene` seen from `view`, ray cast on a `size` (w, h)
+    grid over the photo: a list of (k, 2) polygons in the full-size photo's pixels (centres
+    at integers), distorted like the camera when it has distortion."""
+    w, h = cameras.size
+    scale = np.array([size[0] / w, size[1] / h])
+    K = cameras.K.copy()
+    K[:2] *= scale[:, None]
+    K[:2, 2] = scale * (cameras.K[:2, 2] + 0.5)  # the grid's pixel centres, as Open3D puts them (render.py)
+    pose = cameras.views[view]
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+        o3d.core.Tensor(K), o3d.core.Tensor(extrinsic_matrix(pose.R, pose.t)), int(size[0]), int(size[1]))
+    hit = np.isfinite(scene.cast_rays(rays)["t_hit"].numpy())
+    contours, _ = cv2.findContours(hit.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    polygons = [(c.reshape(-1, 2) + 0.5) / scale - 0.5 for c in contours]
+    K_inv = np.linalg.inv(cameras.K)
+    return [project_camera(cameras, np.column_stack([c, np.ones(len(c))]) @ K_inv.T) for c in polygons]
+
+
+def _circles(image: np.ndarray, centres: np.ndarray, radius: float, colour) -> None:
+    """Draw a circle of `radius` pixels around each of `centres` (n, 2), in one call."""
+    angles = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    ring = radius * np.column_stack([np.cos(angles), np.sin(angles)])
+    polygons = np.rint((centres[:, None, :] + ring[None]) * 16).astype(np.int32)
+    cv2.polylines(image, list(polygons), True, colour, 1, cv2.LINE_AA, shift=4)
+
+
+def _crosses(image: np.ndarray, centres: np.ndarray, half: float, colour) -> None:
+    """Draw an x of half-width `half` pixels on each of `centres` (n, 2), in one call."""
+    arms = half * np.array([[[-1, -1], [1, 1]], [[-1, 1], [1, -1]]], float)
+    segments = np.rint((centres[:, None, None, :] + arms[None]) * 16).astype(np.int32).reshape(-1, 2, 2)
+    cv2.polylines(image, list(segments), False, colour, 1, cv2.LINE_AA, shift=4)
+
+
+def jpeg(image: np.ndarray, max_side: int, quality: int = 85) -> bytes:
+    """(h, w, 3) RGB, uint8 or float in [0, 1] -> JPEG bytes, downscaled to at most `max_side` a side."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8:
+        image = np.clip(np.rint(image * 255.0), 0, 255).astype(np.uint8)
+    scale = max_side / max(image.shape[:2])
+    if scale < 1.0:
+        image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    return cv2.imencode(".jpg", cv2.cvtColor(image[..., :3], cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])[1].tobytes()

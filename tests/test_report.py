@@ -1,0 +1,151 @@
+"""The browser report: `write_outputs` writes report.html, which headless Chromium opens
+from file:// with no network and draws (no errors, the canvas shows the head); the photo
+overlays put the model's outline on the head's silhouette and S1 on its sightings; the
+evaluation page carries Table 1; the batch page links each subject's thumbnail to its page."""
+import base64
+import re
+import shutil
+import subprocess
+from dataclasses import replace
+from html.parser import HTMLParser
+
+import cv2
+import numpy as np
+import pytest
+
+from o3dface.evaluate import EvaluationParams, evaluate
+from o3dface.head import load_generic
+from o3dface.io import View, read_image, write_image
+from o3dface.pipeline import write_outputs
+from o3dface.raycasting import mesh_scene
+from o3dface.report import BatchRow, batch_html, evaluation_page, subject_html
+from o3dface.report.overlay import overlay, silhouette_contours
+from o3dface.report.scene import BACKGROUND
+
+from synthetic_result import synthetic_result
+
+CHROMIUM = shutil.which("chromium")
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    root = tmp_path_factory.mktemp("report")
+    result = synthetic_result(root / "ds")
+    return root, result, write_outputs(result, root / "out", protect=(root / "ds",), snapshot_size=120)
+
+
+class _Tags(HTMLParser):
+    """Every start tag's (name, attributes)."""
+
+    def __init__(self):
+        super().__init__()
+        self.tags = []
+
+    def handle_starttag(self, tag, attrs):
+        self.tags.append((tag, dict(attrs)))
+
+
+def tags(text: str) -> list[tuple[str, dict]]:
+    parser = _Tags()
+    parser.feed(text)
+    return parser.tags
+
+
+def test_page_needs_nothing_outside_itself(written):
+    _, result, files = written
+    page = files["report_html"].read_text()
+    found = tags(page)
+    assert [a for t, a in found if t == "script" and "src" in a] == []
+    assert all(a["src"].startswith("data:image/jpeg;base64,") for t, a in found if t == "img")
+    assert [a for t, a in found if t == "link"] == []
+    assert len([t for t, a in found if t == "img"]) == len(result.cameras.views)
+    assert "Copyright" in page and "three 0.171.0" in page  # the library's licence travels with it
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (make system-deps installs it)")
+def test_chromium_opens_the_page_from_file_and_draws_the_head(written, tmp_path):
+    root, _, files = written
+    shot = tmp_path / "report.png"
+    done = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                           "--hide-scrollbars", "--window-size=1200,900", "--virtual-time-budget=5000", "--no-first-run",
+                           f"--user-data-dir={tmp_path / 'profile'}", "--enable-logging=stderr", "--v=0",
+                           "--dump-dom", f"--screenshot={shot}", files["report_html"].resolve().as_uri()],
+                          capture_output=True, text=True, timeout=180)
+    root_tag = dict(tags(done.stdout)[0][1]) if done.stdout else {}
+    assert root_tag.get("data-viewer") == "ready", (root_tag, done.stderr[-2000:])
+    assert "data-errors" not in root_tag
+    console = [line for line in done.stderr.splitlines() if "CONSOLE" in line or "Uncaught" in line]
+    assert console == [], console
+    x, y, w, h = (int(v) for v in root_tag["data-canvas"].split(","))
+    canvas = read_image(shot)[y + 2:y + h - 2, x + 2:x + w - 2].astype(int)
+    background = np.array([int(BACKGROUND[i:i + 2], 16) for i in (1, 3, 5)])
+    differs = np.abs(canvas - background).max(axis=2) > 30
+    skin = (canvas.max(axis=2) - canvas.min(axis=2)) > 40  # the texture's colour, not grey lines
+    assert differs.mean() > 0.01 and skin.mean() > 0.01, (differs.mean(), skin.mean())
+
+
+def test_outline_lies_on_the_heads_silhouette(written):
+    _, result, _ = written
+    name = list(result.cameras.views)[1]
+    photo = result.photos[name]
+    head = np.any(photo < 250, axis=2)  # synth renders the head on white
+
+    def overlap(cameras) -> float:
+        drawn = np.zeros(photo.shape[:2], np.uint8)
+        contours = silhouette_contours(mesh_scene(result.mesh), cameras, name, cameras.size)
+        cv2.fillPoly(drawn, [np.rint(c).astype(np.int32) for c in contours], 1)
+        return (head & (drawn > 0)).sum() / (head | (drawn > 0)).sum()
+
+    K = result.cameras.K.copy()
+    K[0, 0] *= 1.05
+    K[1, 1] *= 1.05
+    assert overlap(result.cameras) > 0.97
+    assert overlap(replace(result.cameras, K=K)) < overlap(result.cameras) - 0.03
+
+
+def test_overlay_measures_the_s1_reprojection_error(written):
+    _, result, _ = written
+    name = list(result.cameras.views)[0]
+    scene = mesh_scene(result.mesh)
+    s1 = np.array(list(result.s1.values()))
+    index = np.arange(len(s1))
+    exact = result.cameras.project(name, s1)
+    shifted = exact + [3.0, 4.0]
+    assert overlay(scene, result.cameras, name, result.photos[name], s1, index, exact).rms_px < 1e-9
+    drawn = overlay(scene, result.cameras, name, result.photos[name], s1, index, shifted)
+    assert drawn.rms_px == pytest.approx(5.0)
+    image = cv2.imdecode(np.frombuffer(drawn.jpeg, np.uint8), cv2.IMREAD_COLOR)
+    assert max(image.shape[:2]) <= 480 and image.shape[1::-1] == drawn.size
+    moved = replace(result.cameras, views={**result.cameras.views, name: View(result.cameras.views[name].R,
+                                                                                 result.cameras.views[name].t + [0.3, 0, 0])})
+    assert overlay(scene, moved, name, result.photos[name], s1, index, exact).rms_px > 5.0
+
+
+def test_evaluation_page_carries_table1_and_the_heat_map(tmp_path):
+    generic = load_generic("coarse")
+    labels = {k: np.asarray(generic.mesh.vertices)[i] for k, i in generic.labels.items()}
+    measured = evaluate(generic.mesh, labels, generic.mesh, labels, params=EvaluationParams(samples=5000, refine=False))
+    heat = tmp_path / "heat.png"
+    write_image(heat, np.full((40, 60, 3), 0.5))
+    page = subject_html(evaluation_page(measured, generic.mesh, labels, {"heat_map": heat}))
+    assert "Table 1" in page and "Error heat map" in page
+    for region, value in measured.table.items():
+        assert re.search(rf"<td>{region}</td><td class=\"num\">[^<]*</td>", page)
+        assert value < 1e-6  # the model is its own scan
+    assert len([t for t, a in tags(page) if t == "img"]) == 1
+
+
+def test_batch_page_links_each_thumbnail_to_its_subject(written):
+    _, _, files = written
+    snapshot = read_image(files["snapshot_textured"])
+    rows = [BatchRow("alice", "alice/report.html", snapshot, {"face RMS": 0.0061, "focal px": 1432.0}),
+            BatchRow("bob & co", "bob/report.html", snapshot[::2, ::2], {"face RMS": 0.0073})]
+    page = batch_html(rows)
+    found = tags(page)
+    links = [a["href"] for t, a in found if t == "a"]
+    assert links == ["alice/report.html", "alice/report.html", "bob/report.html", "bob/report.html"]
+    images = [a["src"] for t, a in found if t == "img"]
+    for src in images:
+        thumb = cv2.imdecode(np.frombuffer(base64.b64decode(src.split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
+        assert max(thumb.shape[:2]) <= 200
+    assert "bob &amp; co" in page and "0.0061" in page and "<td>1432</td>" in page
