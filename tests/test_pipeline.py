@@ -75,6 +75,21 @@ def test_model_projects_onto_the_face_and_matches_the_scan(run):
     assert measured.scan_to_model.rms < 0.04
 
 
+def test_colmap_model_holds_the_calibration_and_the_tracks(run):
+    """OUT/colmap/ loads in pycolmap with cameras.json's focal and every S1 and S2 point, each
+    with its inlying sightings; COLMAP's own re-projection error agrees with ours."""
+    import pycolmap
+    root, result, written, _ = run
+    model = pycolmap.Reconstruction(str(root / "out" / "colmap"))
+    (camera,) = model.cameras.values()
+    assert camera.params[0] == pytest.approx(read_cameras(root / "out" / "cameras.json").K[0, 0], rel=1e-12)
+    assert len(model.points3D) == len(result.s1) + len(result.s2)
+    assert sum(p.track.length() for p in model.points3D.values()) == len(result.sightings.view)
+    assert min(p.track.length() for p in model.points3D.values()) >= 2
+    assert model.compute_mean_reprojection_error() < 1.0
+    assert written["report_html"].stat().st_size > 100_000
+
+
 def test_resume_reuses_finished_stages(run):
     root, result, *_ = run
     messages = []

@@ -11,7 +11,9 @@ from html.parser import HTMLParser
 
 import cv2
 import numpy as np
+import open3d as o3d
 import pytest
+from scipy.spatial.transform import Rotation
 
 from o3dface.evaluate import EvaluationParams, evaluate
 from o3dface.head import load_generic
@@ -21,6 +23,7 @@ from o3dface.raycasting import mesh_scene
 from o3dface.report import BatchRow, batch_html, evaluation_page, subject_html
 from o3dface.report.overlay import overlay, silhouette_contours
 from o3dface.report.scene import BACKGROUND
+from o3dface.transforms import Similarity
 
 from synthetic_result import synthetic_result
 
@@ -121,18 +124,27 @@ def test_overlay_measures_the_s1_reprojection_error(written):
     assert overlay(scene, moved, name, result.photos[name], s1, index, exact).rms_px > 5.0
 
 
-def test_evaluation_page_carries_table1_and_the_heat_map(tmp_path):
+def test_evaluation_page_shows_the_aligned_model_table1_and_the_heat_map(tmp_path):
+    """The scan is the coarse generic head moved by a known similarity: the page shows the
+    model and its landmarks where that similarity puts them, and Table 1's (zero) errors."""
     generic = load_generic("coarse")
-    labels = {k: np.asarray(generic.mesh.vertices)[i] for k, i in generic.labels.items()}
-    measured = evaluate(generic.mesh, labels, generic.mesh, labels, params=EvaluationParams(samples=5000, refine=False))
+    V = np.asarray(generic.mesh.vertices)
+    labels = {k: V[i] for k, i in generic.labels.items()}
+    moved = Similarity(1.7, Rotation.from_euler("y", 20, degrees=True).as_matrix(), np.array([0.3, -0.2, 5.0]))
+    scan = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(moved.apply(V)), generic.mesh.triangles)
+    scan_labels = {k: moved.apply(v[None])[0] for k, v in labels.items()}
+    measured = evaluate(generic.mesh, labels, scan, scan_labels, params=EvaluationParams(samples=5000, refine=False))
     heat = tmp_path / "heat.png"
     write_image(heat, np.full((40, 60, 3), 0.5))
-    page = subject_html(evaluation_page(measured, generic.mesh, labels, {"heat_map": heat}))
-    assert "Table 1" in page and "Error heat map" in page
+    page = evaluation_page(measured, generic.mesh, labels, {"heat_map": heat})
+    shown = np.frombuffer(base64.b64decode(page.scene["s1"]), "<f4").reshape(-1, 3)
+    np.testing.assert_allclose(shown, np.array(list(scan_labels.values())), atol=1e-4)
+    text = subject_html(page)
+    assert "Table 1" in text and "Error heat map" in text
     for region, value in measured.table.items():
-        assert re.search(rf"<td>{region}</td><td class=\"num\">[^<]*</td>", page)
-        assert value < 1e-6  # the model is its own scan
-    assert len([t for t, a in tags(page) if t == "img"]) == 1
+        assert re.search(rf"<td>{region}</td><td class=\"num\">[^<]*</td>", text)
+        assert value < 1e-6  # the model is the scan, moved
+    assert len([t for t, a in tags(text) if t == "img"]) == 1
 
 
 def test_batch_page_links_each_thumbnail_to_its_subject(written):

@@ -44,8 +44,7 @@ def evaluation_page(evaluation, model: o3d.geometry.TriangleMesh, model_landmark
     """The page of an `evaluate.Evaluation`: the model aligned to the scan (its landmarks as
     S1), Table 1, the surface distances, and the pictures `write_evaluation` wrote
     (heat map, histogram, model beside scan)."""
-    aligned_lm = evaluation.alignment.apply(np.array(list(model_landmarks.values())).reshape(-1, 3))
-    scene = scene_data(model, evaluation.alignment, s1=aligned_lm)
+    scene = scene_data(model, evaluation.alignment, s1=np.array(list(model_landmarks.values())).reshape(-1, 3))
     summary = evaluation.summary()
     table = Table("Table 1: mean |dz| per region (normalised, head height 2)",
                   (("region", "mean |dz|", "test points"),
