@@ -292,5 +292,6 @@ def write_outputs(result: Result, out: Path, protect=(), snapshot_size: int = 48
                                             len(result.s1), protect).items():
             written[f"colmap_{name}"] = path
     from .report import reconstruction_page, write_subject_report
-    written["report_html"] = write_subject_report(out / "report.html", reconstruction_page(result), protect)
+    page = reconstruction_page(result, title=f"o3dface reconstruction: {out.resolve().name}")
+    written["report_html"] = write_subject_report(out / "report.html", page, protect)
     return written

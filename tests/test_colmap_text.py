@@ -11,7 +11,7 @@ import pytest
 from o3dface.calib.observations import Observations
 from o3dface.colmap_text import colmap_camera, project_camera, write_colmap_text
 from o3dface.errors import InputError
-from o3dface.io import Cameras, View, read_cameras
+from o3dface.io import Cameras, View
 
 from synthetic_result import synthetic_result
 

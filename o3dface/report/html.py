@@ -129,6 +129,8 @@ table{border-collapse:collapse;margin:4px 0 12px}td,th{border-bottom:1px solid #
 td.num{text-align:right;font-variant-numeric:tabular-nums}caption{text-align:left;font-weight:600;padding:0 0 4px}
 .batch img{max-height:120px}.outline{color:#3cb43c}.reprojected{color:#eb2828}.measured{color:#b8a000}
 #errors{color:#b00;white-space:pre-wrap}
+.swatch{display:inline-block;width:10px;height:10px;margin-right:4px}.swatch.s1{background:#e62828}
+.swatch.s2{background:#2878e6}.swatch.cameras{border:1px solid #202020;width:8px;height:8px}
 """
 
 # Runs first: any error or console.error on the page is shown in #errors and marks the
@@ -158,7 +160,8 @@ def _document(title: str, body: str, scripts: str, state: str) -> str:
 def _viewer_section(scene: dict) -> str:
     boxes = [(key, label) for key, label in (("s1", "S1 points"), ("s2", "S2 points"), ("cameras", "cameras"))
              if (key if key != "cameras" else "frusta") in scene]
-    layers = "".join(f'<label><input type="checkbox" data-layer="{key}" checked> {label}</label>' for key, label in boxes)
+    layers = "".join(f'<label><input type="checkbox" data-layer="{key}" checked> <span class="swatch {key}"></span>'
+                     f"{label}</label>" for key, label in boxes)
     return ('<section id="model"><h2>Model</h2><canvas id="view3d"></canvas>'
             f'<div class="layers">{layers}<span class="summary">drag to orbit, wheel to zoom, right-drag to pan</span></div>'
             "</section>")
