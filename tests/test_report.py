@@ -17,7 +17,8 @@ from scipy.spatial.transform import Rotation
 
 from o3dface.evaluate import EvaluationParams, evaluate
 from o3dface.head import load_generic
-from o3dface.io import View, read_image, write_image
+from o3dface.cli import main
+from o3dface.io import Landmarks, View, read_image, write_image, write_landmarks, write_mesh
 from o3dface.pipeline import write_outputs
 from o3dface.raycasting import mesh_scene
 from o3dface.report import BatchRow, batch_html, evaluation_page, subject_html
@@ -161,3 +162,14 @@ def test_batch_page_links_each_thumbnail_to_its_subject(written):
         thumb = cv2.imdecode(np.frombuffer(base64.b64decode(src.split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
         assert max(thumb.shape[:2]) <= 200
     assert "bob &amp; co" in page and "0.0061" in page and "<td>1432</td>" in page
+
+
+def test_evaluate_command_writes_its_report(tmp_path):
+    generic = load_generic("coarse")
+    V = np.asarray(generic.mesh.vertices)
+    write_mesh(tmp_path / "model.ply", generic.mesh)
+    write_landmarks(tmp_path / "landmarks.json", Landmarks({k: V[i] for k, i in generic.labels.items()}))
+    assert main(["evaluate", str(tmp_path / "model.ply"), "--scan", str(tmp_path / "model.ply"),
+                 "--landmarks", str(tmp_path / "landmarks.json"), "--out", str(tmp_path / "eval")]) == 0
+    page = (tmp_path / "eval" / "report.html").read_text()
+    assert "Table 1" in page and "Error heat map" in page and 'id="o3dface-scene"' in page
