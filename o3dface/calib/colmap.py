@@ -207,9 +207,13 @@ def compare(reference: Cameras, ours: Cameras, *, reference_points: np.ndarray |
 
 
 def rotation_angle_deg(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """(n,) angle in degrees of the rotation between each A_i and B_i, (n, 3, 3) each."""
-    cos = (np.einsum("nij,nij->n", A, B) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    """(n,) angle in degrees of the rotation between each A_i and B_i, (n, 3, 3) each:
+    atan2 of the sine (from the skew part of A_iᵀ B_i) and the cosine (from its trace),
+    exact near zero where arccos of the trace alone loses half the digits."""
+    M = np.einsum("nki,nkj->nij", A, B)
+    skew = np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], axis=1)
+    cos = (np.trace(M, axis1=1, axis2=2) - 1.0) / 2.0
+    return np.degrees(np.arctan2(np.linalg.norm(skew, axis=1) / 2.0, cos))
 
 
 def _relative_rotation_diff_deg(R_ref: np.ndarray, R_ours: np.ndarray) -> np.ndarray:
