@@ -230,15 +230,59 @@ def add_synth(commands) -> None:
     p.add_argument("--pitch", type=float, default=0.0, help="camera elevation above the face, degrees (default: 0)")
     p.add_argument("--noise", type=float, default=0.0, help="click noise std in pixels (default: 0)")
     p.add_argument("--size", default="640x480", help="image size WxH in pixels (default: 640x480)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the click noise (default: 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the click noise and the capture (default: 0)")
     p.add_argument("--out", required=True, type=Path, help="output folder (new, empty, or a previous synth output)")
+    add_capture_options(p)
     p.set_defaults(run=run_synth)
+
+
+def add_capture_options(p) -> None:
+    """The conditions of a real capture (o3dface.capture.conditions), each off by default;
+    --realism photo turns on a plausible mix, and any option given overrides it."""
+    from .capture.conditions import EXPRESSIONS, PRESETS
+    g = p.add_argument_group("capture conditions", "photographs rather than exact renders (default: all off)")
+    g.add_argument("--realism", choices=sorted(PRESETS), default="plain",
+                   help="a preset: 'photo' = room light, clutter, noise 2.5, JPEG 85, slight blur, exposure and white "
+                        "balance drift, talking and blinking, a wobbling turn, 2 bad clicks, IMG_NNNN names (default: plain)")
+    on = dict(action="store_const", const=True, default=None)
+    g.add_argument("--lighting", **on, help="a key light fixed in the room, fill and ambient, specular highlights")
+    g.add_argument("--background", choices=("white", "clutter"), help="behind the head: white, or a cluttered room")
+    g.add_argument("--sensor-noise", type=float, metavar="GREY", help="noise std at mid-grey, grey levels (shot + read)")
+    g.add_argument("--jpeg-quality", type=int, metavar="Q", help="write JPEG files at quality Q (1-100)")
+    g.add_argument("--defocus-px", type=float, metavar="PX", help="defocus blur std, pixels")
+    g.add_argument("--motion-px", type=float, metavar="PX", help="horizontal motion smear of the head, pixels")
+    g.add_argument("--exposure-stops", type=float, metavar="STOPS", help="per-view exposure drift std, stops")
+    g.add_argument("--white-balance", type=float, metavar="STD", help="per-view white-balance drift std (log gain)")
+    g.add_argument("--distortion", type=_pair, metavar="K1,K2", help="radial lens distortion, written to cameras.json")
+    g.add_argument("--texture-scale", type=float, metavar="S", help="skin texture resolution factor (< 1: blurry)")
+    g.add_argument("--expressions", type=lambda t: tuple(x for x in t.split(",") if x), metavar="LIST",
+                   help=f"comma-separated, changing view to view: {', '.join(EXPRESSIONS)} (ICT subjects)")
+    g.add_argument("--wobble-deg", type=float, metavar="DEG", help="per-view pitch and roll wobble std, degrees")
+    g.add_argument("--sway", type=float, metavar="F", help="per-view head translation std, x head height")
+    g.add_argument("--axis-drift-deg", type=float, metavar="DEG", help="tilt of the turning axis, first to last view")
+    g.add_argument("--click-outliers", type=int, metavar="N", help="N clicks moved 10-30 px off")
+    g.add_argument("--shuffle-names", **on, help="camera-style names IMG_NNNN, numbered out of turning order")
+
+
+def capture_conditions(args):
+    """The CaptureConditions the synth options ask for."""
+    from dataclasses import fields
+    from .capture.conditions import CaptureConditions, conditions_from
+    return conditions_from(args.realism, **{f.name: getattr(args, f.name) for f in fields(CaptureConditions)})
+
+
+def _pair(text: str) -> tuple[float, float]:
+    try:
+        k1, k2 = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected K1,K2 (two numbers), got {text!r}") from None
+    return k1, k2
 
 
 def run_synth(args) -> int:
     from .synth import SynthParams, load_subject, make_dataset
     params = SynthParams(views=args.views, yaw_deg=args.yaw, pitch_deg=args.pitch, noise_px=args.noise,
-                         size=parse_size(args.size), seed=args.seed)
+                         size=parse_size(args.size), seed=args.seed, capture=capture_conditions(args))
     params.check()
     subject = load_subject(args.subject)
     written = make_dataset(subject, args.out, params, progress=lambda m: print(m, file=sys.stderr, flush=True))

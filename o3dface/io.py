@@ -62,11 +62,22 @@ class Cameras:
         v = self.views[view]
         return self.K @ np.hstack([v.R, v.t[:, None]])
 
+    @property
+    def distortion(self) -> tuple[float, float] | None:
+        """Radial distortion (k1, k2) from `"distortion": {"model": "radial", "k": [k1, k2]}`, or None."""
+        radial = self.extra.get("distortion")
+        return None if radial is None else (float(radial["k"][0]), float(radial["k"][1]))
+
     def project(self, view: str, points: np.ndarray) -> np.ndarray:
-        """(n, 3) world points -> (n, 2) pixels in `view`."""
+        """(n, 3) world points -> (n, 2) pixels in `view` (through the radial distortion,
+        when there is one, applied to normalised coordinates before K)."""
         v = self.views[view]
         # einsum: several times faster than BLAS for (n, 3) x (3, 3) products here
         cam = np.einsum("ij,nj->ni", v.R, np.asarray(points, float)) + v.t
+        if self.distortion is not None:
+            k1, k2 = self.distortion
+            r2 = (cam[:, 0] ** 2 + cam[:, 1] ** 2) / cam[:, 2] ** 2
+            cam = cam * np.column_stack([1 + k1 * r2 + k2 * r2 ** 2] * 2 + [np.ones(len(cam))])
         pix = np.einsum("ij,nj->ni", self.K, cam)
         return pix[:, :2] / pix[:, 2:3]
 
@@ -186,15 +197,18 @@ def read_images(paths) -> dict[str, np.ndarray]:
     return images
 
 
-def write_image(path: str | Path, image: np.ndarray, protect=()) -> Path:
-    """(h, w, 3) RGB (uint8, or float in [0, 1]) -> a PNG/JPEG file, atomically."""
+def write_image(path: str | Path, image: np.ndarray, protect=(), jpeg_quality: int = 95) -> Path:
+    """(h, w, 3) RGB (uint8, or float in [0, 1]) -> a PNG/JPEG file (by its suffix;
+    JPEG at `jpeg_quality`, 0-100), atomically."""
     image = np.asarray(image)
     if image.dtype != np.uint8:
         image = np.clip(np.rint(image * 255.0), 0, 255).astype(np.uint8)
     if image.ndim == 3 and image.shape[2] >= 3:
         image = cv2.cvtColor(image[..., :3], cv2.COLOR_RGB2BGR)
     with atomic_path(path, protect) as tmp:
-        ok, buf = cv2.imencode(Path(path).suffix or ".png", image)
+        suffix = Path(path).suffix.lower() or ".png"
+        options = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if suffix in (".jpg", ".jpeg") else []
+        ok, buf = cv2.imencode(suffix, image, options)
         if not ok:
             raise OutputError(f"{path}: cannot encode an image with this extension")
         tmp.write_bytes(buf.tobytes())
@@ -314,6 +328,11 @@ def read_cameras(path: str | Path) -> Cameras:
             raise SchemaError(path, f"views.{name}.R is not a rotation matrix")
         views[name] = View(R, t)
     extra = {k: v for k, v in doc.items() if k not in ("image_size", "K", "views", "convention")}
+    if "distortion" in extra:
+        radial = extra["distortion"]
+        if not isinstance(radial, dict) or radial.get("model") != "radial":
+            raise SchemaError(path, "distortion must be {\"model\": \"radial\", \"k\": [k1, k2]}")
+        _number_array(path, "distortion.k", radial.get("k"), (2,))
     return Cameras(size, K / K[2, 2], views, extra)
 
 

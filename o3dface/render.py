@@ -45,9 +45,13 @@ class RenderParams:
 @dataclass(frozen=True)
 class Rendering:
     """`color` (h, w, 3) float32 RGB in [0, 1]; `depth` (h, w) float32 camera z in mesh
-    units, `inf` where no surface is seen."""
+    units, `inf` where no surface is seen. The ray caster also gives, in camera axes,
+    `normals` (h, w, 3) float32, unit, turned towards the camera (zero off the surface)
+    and `rays` (h, w, 3) float32, each pixel's viewing direction with unit z."""
     color: np.ndarray
     depth: np.ndarray
+    normals: np.ndarray | None = None
+    rays: np.ndarray | None = None
 
     @property
     def mask(self) -> np.ndarray:
@@ -61,14 +65,14 @@ class RenderTimeout(RuntimeError):
 
 # ---------------------------------------------------------------- ray casting
 def raycast(mesh: o3d.geometry.TriangleMesh, K: np.ndarray, R: np.ndarray, t: np.ndarray,
-            params: RenderParams = RenderParams()) -> Rendering:
+            params: RenderParams = RenderParams(), distortion: tuple[float, float] | None = None) -> Rendering:
     """Render `mesh` seen by the camera `K` (3, 3), `R` (3, 3), `t` (3,) by casting one ray
-    through each pixel centre."""
+    through each pixel centre; with `distortion` (k1, k2) the lens bends each ray as
+    `io.Cameras.project` does (radial, on normalised coordinates)."""
     arrays = mesh_arrays(mesh)
     scene = raycasting_scene(arrays["vertices"], arrays["triangles"])
     w, h = params.size
-    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-        o3d.core.Tensor(_open3d_intrinsics(K)), o3d.core.Tensor(extrinsic_matrix(R, t)), w, h)
+    rays = camera_rays(K, R, t, params.size, distortion)
     hit = scene.cast_rays(rays)
     depth = hit["t_hit"].numpy().astype(np.float32)  # ray directions have unit camera z
     ids = hit["primitive_ids"].numpy().astype(np.int64)
@@ -79,12 +83,37 @@ def raycast(mesh: o3d.geometry.TriangleMesh, K: np.ndarray, R: np.ndarray, t: np
     tri = ids[seen]
     bary = np.column_stack([1.0 - bary_uv[seen].sum(1), bary_uv[seen]])  # (n, 3) weights of v0, v1, v2
     albedo = surface_colour(arrays, tri, bary)
+    world_dirs = rays.numpy()[seen][:, 3:]
+    normals = np.einsum("nk,nkd->nd", bary, arrays["vertex_normals"][arrays["triangles"][tri]])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    normals *= np.sign(-np.sum(normals * world_dirs, axis=1))[:, None]  # two-sided: towards the camera
     if params.lit:
-        normals = np.einsum("nk,nkd->nd", bary, arrays["vertex_normals"][arrays["triangles"][tri]])
-        view_dirs = rays.numpy()[seen][:, 3:]
-        albedo *= _lambert(normals, view_dirs, R)[:, None]
+        albedo *= _lambert(normals, R)[:, None]
     color[seen] = albedo
-    return Rendering(color, depth)
+    normal_image = np.zeros((h, w, 3), np.float32)
+    normal_image[seen] = normals @ np.asarray(R).T
+    return Rendering(color, depth, normal_image, (rays.numpy()[..., 3:] @ np.asarray(R).T).astype(np.float32))
+
+
+def camera_rays(K: np.ndarray, R: np.ndarray, t: np.ndarray, size: tuple[int, int],
+                distortion: tuple[float, float] | None = None) -> o3d.core.Tensor:
+    """(h, w, 6) rays for `RaycastingScene`: the camera centre and, per pixel centre, the
+    world direction whose camera z is 1. A distorted pixel's ray is found by inverting
+    x_d = x (1 + k1 r² + k2 r⁴) by fixed-point iteration (converges for |k r²| well below 1)."""
+    w, h = size
+    if distortion is None or not np.any(distortion):
+        return o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+            o3d.core.Tensor(_open3d_intrinsics(K)), o3d.core.Tensor(extrinsic_matrix(R, t)), w, h)
+    k1, k2 = distortion
+    u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    xd = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]], axis=-1)  # zero skew (io.Cameras)
+    x = xd.copy()
+    for _ in range(30):
+        r2 = np.sum(x * x, axis=-1, keepdims=True)
+        x = xd / (1.0 + k1 * r2 + k2 * r2 * r2)
+    directions = np.concatenate([x, np.ones((h, w, 1))], axis=-1) @ np.asarray(R)  # Rᵀ d, per pixel
+    origins = np.broadcast_to(-np.asarray(R).T @ np.asarray(t), (h, w, 3))
+    return o3d.core.Tensor(np.concatenate([origins, directions], axis=-1).astype(np.float32))
 
 
 def surface_colour(arrays: dict, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
@@ -113,12 +142,11 @@ def _bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return (top * (1 - fy) + bottom * fy).astype(np.float32)
 
 
-def _lambert(normals: np.ndarray, view_dirs: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Shade (n,) in [0.3, 1]: ambient plus a two-sided diffuse light from the camera's upper left."""
-    n = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-    facing = np.sign(-np.sum(n * view_dirs, axis=1))[:, None]
+def _lambert(normals: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Shade (n,) in [0.3, 1]: ambient plus a diffuse light from the camera's upper left;
+    `normals` (n, 3) unit, world axes, turned towards the camera."""
     light = -R.T @ (LIGHT_DIRECTION / np.linalg.norm(LIGHT_DIRECTION))  # towards the light, world axes
-    return 0.3 + 0.7 * np.clip((n * facing) @ light, 0.0, 1.0)
+    return 0.3 + 0.7 * np.clip(normals @ light, 0.0, 1.0)
 
 
 # ---------------------------------------------------------------- offscreen renderer

@@ -11,36 +11,45 @@ Views are ray cast (`render.raycast`): exact, deterministic and never stalls.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
 import cv2
 import numpy as np
 import open3d as o3d
+from scipy.spatial import cKDTree
 
+from .capture.background import cluttered_room
+from .capture.conditions import PLAIN, CaptureConditions
+from .capture.person import expression_weights, head_motion
+from .capture.sensor import draw_settings, photograph
 from .errors import InputError, OutputError
-from .io import (Cameras, Features, Landmarks, View, read_landmarks, read_mesh, write_cameras,
-                 write_features, write_image, write_landmarks, write_mesh)
+from .io import (Cameras, Features, Landmarks, View, jsonable, read_landmarks, read_mesh, write_cameras,
+                 write_features, write_image, write_json, write_landmarks, write_mesh)
 from .labels import LABELS
 from .raycasting import first_hits, mesh_scene
 from .render import RenderParams, intrinsics, orbit_pose, raycast
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets"
 SAMPLE_DIR = ASSETS / "sample" / "lee_perry_smith"
-OUTPUT_NAMES = frozenset({"images", "cameras.json", "features.json", "landmarks.json", "scan.ply"})
+OUTPUT_NAMES = frozenset({"images", "cameras.json", "features.json", "landmarks.json", "scan.ply", "synth.json"})
 
 
 @dataclass(frozen=True)
 class Subject:
     """A head to photograph: `mesh` the textured surface the camera sees, `scan` the
     ground-truth surface (same frame), `landmarks` on it (with head_height), `sources`
-    the files or folders it was read from (never overwritten)."""
+    the files or folders it was read from (never overwritten). A subject that can change
+    its expression has `blendshapes` (names, (k, n, 3) offsets of `mesh`'s vertices) and
+    its labels' `landmark_vertices`."""
     name: str
     mesh: o3d.geometry.TriangleMesh
     scan: o3d.geometry.TriangleMesh
     landmarks: Landmarks
     sources: tuple[Path, ...] = ()
+    blendshapes: tuple[tuple[str, ...], np.ndarray] | None = None
+    landmark_vertices: dict[str, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -49,7 +58,8 @@ class SynthParams:
     (positive shows the subject's left side); the camera looks down from `pitch_deg`
     above; Gaussian click noise of `noise_px` pixels (std per coordinate) drawn with
     `seed`; `size` (w, h) pixels; a `focal_mm` lens (35 mm equivalent) with the head
-    filling `fill` of the image height."""
+    filling `fill` of the image height; `capture` the conditions of a real photograph
+    (capture.conditions; exact unlit renders by default), drawn with `seed` too."""
     views: int = 9
     yaw_deg: float = 40.0
     pitch_deg: float = 0.0
@@ -58,6 +68,7 @@ class SynthParams:
     seed: int = 0
     focal_mm: float = 50.0
     fill: float = 0.6
+    capture: CaptureConditions = PLAIN
 
     def check(self) -> None:
         """Raise InputError naming the option that is out of range."""
@@ -73,6 +84,7 @@ class SynthParams:
             raise InputError("--size", f"each side must be between 16 and 8192 pixels, got {self.size}")
         if not 0.1 <= self.fill <= 1.0 or self.focal_mm <= 0:
             raise InputError("fill/focal_mm", "fill must be in [0.1, 1] and focal_mm positive")
+        self.capture.check()
 
 
 # ---------------------------------------------------------------- subjects
@@ -111,47 +123,148 @@ def subject_from_folder(folder: Path, name: str) -> Subject:
 def make_dataset(subject: Subject, out_dir: str | Path, params: SynthParams = SynthParams(),
                  progress: Callable[[str], None] | None = None) -> dict[str, Path]:
     """Render `subject` as `params` asks and write the dataset (DESIGN.md) into `out_dir`:
-    images/view_XX.png, cameras.json, features.json, landmarks.json, scan.ply.
-    Returns {what: path}."""
+    images/, cameras.json, features.json, landmarks.json, scan.ply (the reference
+    view's shape: the view nearest the front) and synth.json (every condition, and
+    what was drawn for each view). Returns {what: path}."""
     params.check()
-    out = Path(out_dir)
-    prepare_output_folder(out, params.views)
-    protect = subject.sources
-    cameras = dataset_cameras(subject.landmarks, subject.scan, params)
+    out, capture, protect = Path(out_dir), params.capture, subject.sources
     rng = np.random.default_rng(params.seed)
     noise = rng.normal(0.0, params.noise_px, size=(params.views, len(LABELS), 2))
+    room_rng, person_rng, shot_rng, click_rng = np.random.default_rng([params.seed, 1]).spawn(4)
+    names = view_names(params, click_rng)
+    prepare_output_folder(out, names)
+    subject = with_texture_scale(subject, capture.texture_scale)
+    weights = _expressions(subject, capture, params.views, person_rng)
+    reference = int(np.argmin(np.abs(_view_yaws(params))))
+    scan, landmarks = _shape_truth(subject, None if weights is None else weights[reference])
+    motion = head_motion(capture, params.views, landmarks.head_height, person_rng)
+    cameras = dataset_cameras(landmarks, scan, params, names, motion[:2])
+    room = cluttered_room(params.size, room_rng) if capture.background == "clutter" else None
     points: dict[str, dict[str, np.ndarray]] = {label: {} for label in LABELS}
-    render_params = RenderParams(params.size, lit=False)
-    scene = mesh_scene(subject.mesh)
-    for i, (name, view) in enumerate(sorted(cameras.views.items())):
-        image = raycast(subject.mesh, cameras.K, view.R, view.t, render_params)
-        write_image(out / "images" / name, image.color, protect)
-        clicks = visible_clicks(subject.landmarks, cameras, name, scene)
+    shots = {}
+    for i, name in enumerate(names):
+        mesh, seen_landmarks = (subject.mesh, landmarks) if weights is None else _shaped(subject, weights[i])
+        view = cameras.views[name]
+        rendering = raycast(mesh, cameras.K, view.R, view.t, RenderParams(params.size, lit=False), cameras.distortion)
+        settings = draw_settings(capture, shot_rng)
+        image = photograph(rendering, room, capture, settings, shot_rng)
+        write_image(out / "images" / name, image, protect, jpeg_quality=capture.jpeg_quality or 95)
+        clicks = visible_clicks(seen_landmarks, cameras, name, mesh_scene(mesh))
         for label, xy in clicks.items():
-            noisy = xy + noise[i, LABELS.index(label)]
-            points[label][name] = np.clip(noisy, -0.5, np.array(params.size) - 0.5)
+            points[label][name] = np.clip(xy + noise[i, LABELS.index(label)], -0.5, np.array(params.size) - 0.5)
+        shots[name] = {"turn_index": i, "yaw_deg": float(_view_yaws(params)[i]), "exposure_gain": settings.gain,
+                       "white_balance": settings.white_balance, "pitch_roll_deg": motion[2][i],
+                       "translation": motion[1][i],
+                       "expression": {} if weights is None else
+                       {n: float(w) for n, w in zip(subject.blendshapes[0], weights[i]) if w > 0}}
         if progress:
-            yaw = _view_yaws(params)[i]
-            progress(f"view {i + 1}/{params.views} ({name}, yaw {yaw:+.1f} deg): "
+            progress(f"view {i + 1}/{params.views} ({name}, yaw {shots[name]['yaw_deg']:+.1f} deg): "
                      f"{len(clicks)}/{len(LABELS)} labels visible")
+    outliers = add_click_outliers(points, capture.click_outliers, click_rng, params.size)
     # a label seen in one view only cannot be triangulated: features.json leaves it out
     features = Features(params.size, {label: per_view for label, per_view in points.items() if len(per_view) >= 2})
+    record = {"subject": subject.name, "params": {k: v for k, v in vars(params).items() if k != "capture"},
+              "conditions": vars(capture), "reference_view": names[reference], "views": shots,
+              "click_outliers": outliers, "expressions_applied": weights is not None,
+              "background": "procedural room (o3dface.capture.background)" if room is not None else "white"}
     return {"images": out / "images",
             "cameras": write_cameras(out / "cameras.json", cameras, protect),
             "features": write_features(out / "features.json", features, protect),
-            "landmarks": write_landmarks(out / "landmarks.json", subject.landmarks, protect),
-            "scan": write_mesh(out / "scan.ply", subject.scan, protect)}
+            "landmarks": write_landmarks(out / "landmarks.json", landmarks, protect),
+            "scan": write_mesh(out / "scan.ply", scan, protect),
+            "synth": write_json(out / "synth.json", jsonable(record), protect)}
 
 
-def dataset_cameras(landmarks: Landmarks, scan: o3d.geometry.TriangleMesh, params: SynthParams) -> Cameras:
+def view_names(params: SynthParams, rng: np.random.Generator) -> list[str]:
+    """File names in turning order: view_XX, or camera-style IMG_NNNN numbered in a
+    shuffled order (`capture.shuffle_names`); .jpg when JPEG is asked."""
+    ext = params.capture.image_extension
+    if not params.capture.shuffle_names:
+        return [f"view_{i:02d}{ext}" for i in range(params.views)]
+    first = int(rng.integers(1000, 9000 - params.views))
+    return [f"IMG_{first + k:04d}{ext}" for k in rng.permutation(params.views)]
+
+
+def add_click_outliers(points: dict[str, dict[str, np.ndarray]], count: int, rng: np.random.Generator,
+                       size: tuple[int, int]) -> list[dict]:
+    """Move `count` of the clicks 10-30 px off in random directions (as users misclick), in
+    place; return what was moved."""
+    clicks = [(label, view) for label, per_view in points.items() for view in sorted(per_view)]
+    moved = []
+    for k in rng.choice(len(clicks), size=min(count, len(clicks)), replace=False) if count else []:
+        label, view = clicks[k]
+        angle, distance = rng.uniform(0, 2 * np.pi), rng.uniform(10.0, 30.0)
+        offset = distance * np.array([np.cos(angle), np.sin(angle)])
+        points[label][view] = np.clip(points[label][view] + offset, -0.5, np.array(size) - 0.5)
+        moved.append({"label": label, "view": view, "offset_px": offset})
+    return moved
+
+
+def with_texture_scale(subject: Subject, scale: float) -> Subject:
+    """The subject with its texture's resolution reduced by `scale` (area-averaged, then
+    brought back to size bilinearly: a low-resolution, blurry skin)."""
+    if scale >= 1.0 or not subject.mesh.has_textures():
+        return subject
+    texture = np.asarray(subject.mesh.textures[0])
+    h, w = texture.shape[:2]
+    small = cv2.resize(texture, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
+    mesh = o3d.geometry.TriangleMesh(subject.mesh)
+    mesh.textures = [o3d.geometry.Image(np.ascontiguousarray(cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)))]
+    return replace(subject, mesh=mesh)
+
+
+def _expressions(subject: Subject, capture: CaptureConditions, views: int, rng) -> np.ndarray | None:
+    """(views, k) blendshape weights, or None when none are asked or the subject has none."""
+    if not capture.expressions or subject.blendshapes is None:
+        return None
+    return expression_weights(capture, list(subject.blendshapes[0]), views, rng)
+
+
+def _shaped(subject: Subject, weights: np.ndarray) -> tuple[o3d.geometry.TriangleMesh, Landmarks]:
+    """The subject's mesh and landmarks with blendshape `weights` (k,) applied."""
+    V = np.asarray(subject.mesh.vertices) + np.tensordot(weights, subject.blendshapes[1], axes=1)
+    mesh = o3d.geometry.TriangleMesh(subject.mesh)
+    mesh.vertices = o3d.utility.Vector3dVector(V)
+    mesh.compute_vertex_normals()
+    points = {label: V[i].copy() for label, i in subject.landmark_vertices.items()}
+    top = float(np.asarray(subject.scan.vertices)[:, 1].max())
+    return mesh, Landmarks(points, subject.landmarks.units, top - float(points["chin"][1]))
+
+
+def _shape_truth(subject: Subject, weights: np.ndarray | None) -> tuple[o3d.geometry.TriangleMesh, Landmarks]:
+    """The ground truth of the reference view: the subject's scan and landmarks, or, with
+    an expression, the scan's facets on that shape (a scan's vertices are the head's:
+    `range_scan_surface` keeps a subset) and its landmarks."""
+    if weights is None:
+        return subject.scan, subject.landmarks
+    mesh, landmarks = _shaped(subject, weights)
+    gap, index = cKDTree(np.asarray(subject.mesh.vertices)).query(np.asarray(subject.scan.vertices))
+    if gap.max() > 1e-9 * landmarks.head_height:
+        return range_scan_surface(mesh), landmarks
+    scan = o3d.geometry.TriangleMesh(subject.scan)
+    scan.vertices = o3d.utility.Vector3dVector(np.asarray(mesh.vertices)[index])
+    scan.compute_vertex_normals()
+    return scan, landmarks
+
+
+def dataset_cameras(landmarks: Landmarks, scan: o3d.geometry.TriangleMesh, params: SynthParams,
+                    names: list[str] | None = None, motion: tuple[np.ndarray, np.ndarray] | None = None) -> Cameras:
     """Ground-truth cameras in the scan frame: one K, and the camera orbiting the head
-    about the vertical axis through the head's centre (the head turning the other way)."""
+    about the vertical axis through the head's centre (the head turning the other way).
+    `motion` (rotations (n, 3, 3), translations (n, 3), camera axes) moves the head about
+    its centre in each view; the radial distortion asked for is written with them."""
     K, target, distance = framing(landmarks, scan, params)
+    names = names or [f"view_{i:02d}.png" for i in range(params.views)]
     views = {}
     for i, yaw in enumerate(_view_yaws(params)):
         R, t = orbit_pose(target, distance, yaw, params.pitch_deg)
-        views[f"view_{i:02d}.png"] = View(R, t)
-    return Cameras(tuple(params.size), K, views)
+        if motion is not None:  # x_cam = Q (R (X - c)) + R c + t + d: the head turned by Q, moved by d
+            Q, d = motion[0][i], motion[1][i]
+            R, t = Q @ R, R @ target + t + d - Q @ R @ target
+        views[names[i]] = View(R, t)
+    k = params.capture.distortion
+    extra = {"distortion": {"model": "radial", "k": list(k)}} if any(k) else {}
+    return Cameras(tuple(params.size), K, views, extra)
 
 
 def framing(landmarks: Landmarks, scan: o3d.geometry.TriangleMesh,
@@ -189,7 +302,7 @@ def visible_clicks(landmarks: Landmarks, cameras: Cameras, view: str, scene: o3d
     return {label: pix[i] for i, label in enumerate(labels) if visible[i]}
 
 
-def prepare_output_folder(out: Path, views: int) -> None:
+def prepare_output_folder(out: Path, names: list[str]) -> None:
     """Refuse a path that is a file, or a non-empty folder that is not a previous synth
     output; in a previous output, remove the view images this run will not rewrite."""
     if out.exists() and not out.is_dir():
@@ -199,9 +312,8 @@ def prepare_output_folder(out: Path, views: int) -> None:
     entries = {p.name for p in out.iterdir()}
     if entries and not (entries <= OUTPUT_NAMES and (out / "cameras.json").is_file()):
         raise OutputError(f"{out}: folder is not empty and is not a synth output; refusing to write into it")
-    keep = {f"view_{i:02d}.png" for i in range(views)}
-    for stale in (out / "images").glob("view_*.png"):
-        if stale.name not in keep:
+    for stale in (out / "images").glob("*"):
+        if stale.is_file() and stale.name not in names:
             stale.unlink()
 
 
@@ -241,7 +353,10 @@ def ict_subject(seed: int, params: IctParams = IctParams()) -> Subject:
     mesh.compute_vertex_normals()
     points = {label: V[index].copy() for label, index in model["labels"].items()}
     landmarks = Landmarks(points, "cm", float(V[:, 1].max() - points["chin"][1]))
-    return Subject(f"ict:{seed}", mesh, range_scan_surface(mesh), landmarks, (ICT_DIR.resolve(),))
+    deltas = model["expression_deltas"]
+    caps = np.stack([deltas[:, loop].mean(axis=1) for loop in model["caps"]], axis=1)  # the caps' centres follow their loops
+    return Subject(f"ict:{seed}", mesh, range_scan_surface(mesh), landmarks, (ICT_DIR.resolve(),),
+                   (model["expression_names"], np.concatenate([deltas, caps], axis=1)), dict(model["labels"]))
 
 
 def range_scan_surface(surface: o3d.geometry.TriangleMesh, max_pitch_deg: float = 10.0,
@@ -296,19 +411,23 @@ def _ict_model() -> dict:
     """The run-time ICT assets (read once): generic vertices, triangles, corner UVs
     (Open3D's: u in [0, 1], v from the top), identity deltas, caps, label vertices, masks."""
     if not _ICT_CACHE:
-        required = ["generic_neutral_face_headneck.obj", "identity_modes.npz", "labels.json", "skin_masks.png"]
+        required = ["generic_neutral_face_headneck.obj", "identity_modes.npz", "labels.json", "skin_masks.png",
+                    "expressions.npz"]
         for name in required:
             if not (ICT_DIR / name).is_file():
                 raise InputError(ICT_DIR / name, "ICT asset missing; rebuild with scripts/build_ict_assets.py")
         V, VT, Fv, Ft = read_obj_in_order(ICT_DIR / required[0])
         modes = np.load(ICT_DIR / required[1])
         masks = cv2.imread(str(ICT_DIR / required[3]), cv2.IMREAD_UNCHANGED)
+        expressions = np.load(ICT_DIR / required[4])
         _ICT_CACHE.update(
             vertices=V, triangles=Fv, uvs=np.stack([VT[Ft, 0] / 2, 1 - VT[Ft, 1]], axis=-1),
             deltas=modes["deltas"].astype(np.float64), squares=modes["cap_squares"],
             caps=[modes["cap_right_eye"], modes["cap_left_eye"], modes["cap_mouth"]],
             labels=json.loads((ICT_DIR / required[2]).read_text())["vertex_indices"],
-            masks=cv2.cvtColor(masks, cv2.COLOR_BGRA2RGBA).astype(np.float32) / 255.0)
+            masks=cv2.cvtColor(masks, cv2.COLOR_BGRA2RGBA).astype(np.float32) / 255.0,
+            expression_names=tuple(str(n) for n in expressions["names"]),
+            expression_deltas=expressions["deltas"].astype(np.float64))
     return _ICT_CACHE
 
 

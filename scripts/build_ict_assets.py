@@ -8,6 +8,8 @@ Writes:
                                  identity modes; caps: the eye and mouth openings as
                                  oriented boundary loops, with the UV squares their
                                  caps are painted in
+  expressions.npz                deltas (57, 11248, 3) float16, cm, and names: the
+                                 expression blendshapes (ARKit-style names), weights in [0, 1]
   labels.json                    the nine labels -> vertex indices (Multi-PIE 68 points)
   skin_masks.png                 RGBA masks in the UV atlas (u/2, 1 - v): lips, brows,
                                  beard area, cheek/nose redness
@@ -64,6 +66,9 @@ def main() -> None:
     np.savez_compressed(args.out / "identity_modes.npz", deltas=deltas.astype(np.float16),
                         cap_right_eye=loops["right_eye"], cap_left_eye=loops["left_eye"],
                         cap_mouth=loops["mouth"], cap_squares=np.array(squares))
+    expressions = np.load(src / "ict_expression_deltas.npz")
+    np.savez_compressed(args.out / "expressions.npz", deltas=expressions["deltas"][:, :len(V)].astype(np.float16),
+                        names=expressions["names"])
     masks = skin_masks(V, VT, Fv, Ft, np.array(multi_pie))
     cv2.imwrite(str(args.out / "skin_masks.png"), cv2.cvtColor(masks, cv2.COLOR_RGBA2BGRA))
     (args.out / "README.md").write_text(README)
@@ -216,6 +221,9 @@ generic mesh plus a weighted sum of identity modes, with a procedural skin.
 - `identity_modes.npz`: `deltas`, the leading 40 of the 100 identity PCA morph targets,
   rows 0..11247 (the vertices of the OBJ), float16, cm; the eye and mouth openings as
   boundary loops (`cap_*`) and the UV squares (`cap_squares`) their caps are painted in.
+- `expressions.npz`: `deltas` (57, 11248, 3) float16, cm, and `names`: the ICT model's
+  expression blendshapes (ARKit-style: `jawOpen`, `eyeBlink_L`, `mouthSmile_R`, ...),
+  weights in [0, 1]; `o3dface synth --expressions` changes a face from view to view with them.
 - `labels.json`: the vertex of each of the nine o3dface labels (Multi-PIE 68-point
   indices 36, 39, 42, 45 eye corners, 30 nose tip, 48, 54 mouth corners, 27 nose
   bridge, 8 chin, from the ICT-FaceKit README).
