@@ -374,11 +374,14 @@ def range_scan_surface(surface: o3d.geometry.TriangleMesh, max_pitch_deg: float 
     centroids = V[F].mean(axis=1)
     normals = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    facet, ray = np.nonzero(normals @ directions.T > 0.05)
     lift = 1e-4 * np.linalg.norm(np.ptp(V, axis=0))
-    escapes = np.isinf(first_hits(mesh_scene(surface), centroids[facet] + lift * normals[facet],
-                                  directions[ray]))
-    seen = np.bincount(facet, weights=escapes, minlength=len(F)) > 0
+    scene, seen = mesh_scene(surface), np.zeros(len(F), bool)
+    for start in range(16):  # interleaved rounds of directions: most facets escape in the first
+        unseen = np.flatnonzero(~seen)
+        facet, ray = np.nonzero(normals[unseen] @ directions[start::16].T > 0.05)
+        facet, ray = unseen[facet], start + 16 * ray
+        escapes = np.isinf(first_hits(scene, centroids[facet] + lift * normals[facet], directions[ray]))
+        seen[facet[escapes]] = True
     visible = o3d.geometry.TriangleMesh(surface)
     visible.remove_triangles_by_mask(~seen)
     while True:  # keep the head's component, and no vertex where two fans only touch
