@@ -50,6 +50,26 @@ def heat_map(mesh: o3d.geometry.TriangleMesh, errors: np.ndarray, vmax: float, c
     return write_image(path, np.vstack([row, bar]), protect)
 
 
+def contact_sheet(images: list[np.ndarray], path: Path, tile: int = 256, columns: int | None = None,
+                  captions: list[str] | None = None, protect=()) -> Path:
+    """Images (each (h, w, 3), uint8 or float in [0, 1]) side by side in rows of `columns`
+    (default: all in one row), each fitted into a `tile`-pixel square, optionally captioned."""
+    columns = columns or len(images)
+    tiles = []
+    for k, image in enumerate(images):
+        image = np.asarray(image, np.float32) / (255.0 if np.asarray(image).dtype == np.uint8 else 1.0)
+        h, w = image.shape[:2]
+        scale = tile / max(h, w)
+        fitted = cv2.resize(image, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
+        square = np.ones((tile, tile, 3), np.float32)
+        y, x = (tile - fitted.shape[0]) // 2, (tile - fitted.shape[1]) // 2
+        square[y:y + fitted.shape[0], x:x + fitted.shape[1]] = fitted
+        tiles.append(_label(square, captions[k]) if captions else square)
+    tiles += [np.ones_like(tiles[0])] * (-len(tiles) % columns)
+    rows = [np.hstack(tiles[i:i + columns]) for i in range(0, len(tiles), columns)]
+    return write_image(path, np.vstack(rows), protect)
+
+
 def histogram(values: np.ndarray, path: Path, label: str, bins: int = 40, size=(720, 400), protect=()) -> Path:
     """A histogram of `values` (n,) with its axis labelled `label`, written as PNG."""
     w, h = size

@@ -1,0 +1,103 @@
+"""The reconstruction under each capture condition alone and under the `photo` preset.
+
+For every condition, subject and seed: `o3dface synth` (9 views over +-40 degrees,
+1024x1024, 0.5 px click noise) with that condition, then `reconstruct` from the images
+and clicks; the model is aligned to the scan by a similarity on the camera centres alone
+(no ICP) and measured as the face-region RMS, scan to model, in normalised units (head
+height 2), with the focal error against the true K. A run that raises is a row too.
+
+Environment: O3DFACE_BENCH_SUBJECTS (default "sample ict:1 ict:2 ict:3"),
+O3DFACE_BENCH_SEEDS (default 2), O3DFACE_BENCH_CONDITIONS (names below; default all),
+O3DFACE_BENCH_SIZE (default 1024).
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from o3dface.capture.conditions import conditions_from
+from o3dface.evaluate import face_region, normalisation
+from o3dface.io import Cameras, read_cameras, read_landmarks, read_mesh
+from o3dface.pipeline import reconstruct
+from o3dface.raycasting import float_tensor, mesh_scene
+from o3dface.synth import SynthParams, load_subject, make_dataset
+from o3dface.transforms import fit_similarity
+
+TITLE = "Reconstruction under each capture condition (camera-aligned face RMS, focal error)"
+
+CONDITIONS: dict[str, dict] = {
+    "plain": {},
+    "lighting": {"lighting": True},
+    "background": {"background": "clutter"},
+    "sensor_noise": {"sensor_noise": 2.5},
+    "jpeg": {"jpeg_quality": 85},
+    "blur": {"defocus_px": 0.6, "motion_px": 1.0},
+    "exposure_wb": {"exposure_stops": 0.15, "white_balance": 0.03},
+    "distortion": {"distortion": (-0.05, 0.0)},
+    "low_res_skin": {"texture_scale": 0.125},
+    "expressions": {"expressions": ("talk", "blink")},
+    "imperfect_turn": {"wobble_deg": 1.0, "sway": 0.01, "axis_drift_deg": 2.0},
+    "click_outliers": {"click_outliers": 2},
+    "shuffled_names": {"shuffle_names": True},
+    "photo": None,  # the preset
+}
+
+
+def run() -> list[dict]:
+    subjects = os.environ.get("O3DFACE_BENCH_SUBJECTS", "sample ict:1 ict:2 ict:3").split()
+    seeds = range(int(os.environ.get("O3DFACE_BENCH_SEEDS", "2")))
+    names = os.environ.get("O3DFACE_BENCH_CONDITIONS", " ".join(CONDITIONS)).split()
+    side = int(os.environ.get("O3DFACE_BENCH_SIZE", "1024"))
+    rows = []
+    for spec in subjects:
+        subject = load_subject(spec)
+        for name in names:
+            capture = conditions_from("photo") if CONDITIONS[name] is None else conditions_from(**CONDITIONS[name])
+            for seed in seeds:
+                params = SynthParams(views=9, yaw_deg=40.0, noise_px=0.5, size=(side, side), seed=seed, capture=capture)
+                rows.append({"condition": name, "subject": spec, "seed": seed, **measure(subject, params)})
+                print(rows[-1], flush=True)
+    return rows
+
+
+def measure(subject, params: SynthParams) -> dict:
+    """Synthesise, reconstruct and measure one dataset; errors become the row's status."""
+    with tempfile.TemporaryDirectory(prefix="o3dface-bench-") as tmp:
+        folder = Path(tmp) / "ds"
+        make_dataset(subject, folder, params)
+        start = time.perf_counter()
+        try:
+            result = reconstruct(folder / "images", folder / "features.json", progress=lambda m: None)
+        except Exception as e:  # a failure is a result here
+            return {"status": f"{type(e).__name__}: {e}"[:160], "rms": None, "focal_err_pct": None,
+                    "s2": None, "seconds": time.perf_counter() - start}
+        seconds = time.perf_counter() - start
+        truth = read_cameras(folder / "cameras.json")
+        rms = camera_aligned_face_rms(result.mesh, result.cameras, truth, read_mesh(folder / "scan.ply"),
+                                      read_landmarks(folder / "landmarks.json"))
+        focal = float(100 * abs(result.cameras.K[0, 0] / truth.K[0, 0] - 1))
+        return {"status": "ok", "rms": rms, "focal_err_pct": focal, "s2": len(result.s2), "seconds": seconds}
+
+
+def camera_aligned_face_rms(model: o3d.geometry.TriangleMesh, estimated: Cameras, truth: Cameras,
+                            scan: o3d.geometry.TriangleMesh, landmarks, samples: int = 200_000) -> float:
+    """Face-region RMS, scan to model, normalised, after a similarity that maps the
+    estimated camera centres onto the true ones (no ICP: the calibration's error counts)."""
+    views = sorted(set(estimated.views) & set(truth.views))
+    similarity = fit_similarity(np.array([estimated.views[v].centre for v in views]),
+                                np.array([truth.views[v].centre for v in views]))
+    points = {k: np.asarray(v, float) for k, v in landmarks.points.items()}
+    norm = normalisation(scan, points, landmarks.head_height)
+    centre, radius = face_region(points, 1.1)
+    cloud = scan.sample_points_uniformly(samples, use_triangle_normal=True)
+    P, N = np.asarray(cloud.points), np.asarray(cloud.normals)
+    face = P[(np.linalg.norm(P - centre, axis=1) < radius) & (N[:, 2] > 0)]
+    aligned = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(similarity.apply(np.asarray(model.vertices))),
+                                        model.triangles)
+    distance = mesh_scene(aligned).compute_distance(float_tensor(face)).numpy()
+    return float(np.sqrt(np.mean(distance ** 2)) * norm)
