@@ -3,8 +3,8 @@
 them take our calibration and the S1 and S2 tracks as they are.
 
 One camera shared by all views: RADIAL (f, cx, cy, k1, k2) when the calibration carries
-`"distortion": {"model": "radial", "k": [k1, k2]}` (OpenCV's k1, k2 on normalised
-coordinates, which is COLMAP's RADIAL), else SIMPLE_PINHOLE (f, cx, cy), or PINHOLE
+`"distortion": {"model": "radial", "k": [k1, k2]}` (`Cameras.distortion`: OpenCV's k1,
+k2 on normalised coordinates, which is COLMAP's RADIAL), else SIMPLE_PINHOLE (f, cx, cy), or PINHOLE
 (fx, fy, cx, cy) when fx != fy. COLMAP puts pixel (i, j)'s centre at (i + 0.5, j + 0.5),
 we at (i, j) (DESIGN.md), so the principal point and every 2D point get +0.5.
 `cam_from_world` is x_cam = R X + t in OpenCV axes in both; COLMAP's quaternion is
@@ -66,7 +66,7 @@ def colmap_camera(cameras: Cameras) -> tuple[str, list[float]]:
         raise InputError("cameras", f"K has skew {K[0, 1]:g}; COLMAP's camera models have none")
     fx, fy = K[0, 0], K[1, 1]
     cx, cy = K[0, 2] + COLMAP_PIXEL_OFFSET, K[1, 2] + COLMAP_PIXEL_OFFSET
-    k = radial_coefficients(cameras)
+    k = cameras.distortion
     if k is not None:
         if abs(fx - fy) > 1e-9 * fx:
             raise InputError("cameras", "radial distortion with fx != fy has no COLMAP model (RADIAL has one f)")
@@ -74,18 +74,6 @@ def colmap_camera(cameras: Cameras) -> tuple[str, list[float]]:
     if abs(fx - fy) <= 1e-9 * fx:
         return "SIMPLE_PINHOLE", [fx, cx, cy]
     return "PINHOLE", [fx, fy, cx, cy]
-
-
-def radial_coefficients(cameras: Cameras) -> tuple[float, float] | None:
-    """(k1, k2) of `"distortion": {"model": "radial", "k": [k1, k2]}` in cameras.json, None without one."""
-    distortion = cameras.extra.get("distortion")
-    if distortion is None:
-        return None
-    k = distortion.get("k") if isinstance(distortion, dict) else None
-    if (not isinstance(distortion, dict) or distortion.get("model") != "radial" or not isinstance(k, list)
-            or len(k) != 2 or not all(isinstance(x, (int, float)) and np.isfinite(x) for x in k)):
-        raise InputError("cameras", f"distortion must be {{\"model\": \"radial\", \"k\": [k1, k2]}}, got {distortion!r}")
-    return float(k[0]), float(k[1])
 
 
 def _check(points: np.ndarray, sightings: Observations, n_views: int) -> None:
@@ -130,21 +118,11 @@ def _points_text(points, labelled: int, view, track, slot, errors) -> str:
 
 def _reprojection_errors(cameras: Cameras, names, points, view, track, xy) -> np.ndarray:
     """(k,) pixel distance of each sighting from its point projected by its view (with distortion)."""
-    R = np.stack([cameras.views[n].R for n in names])[view]
-    t = np.stack([cameras.views[n].t for n in names])[view]
-    cam = np.einsum("kij,kj->ki", R, points[track]) + t
-    return np.linalg.norm(project_camera(cameras, cam) - xy, axis=1)
-
-
-def project_camera(cameras: Cameras, cam: np.ndarray) -> np.ndarray:
-    """(k, 3) camera-frame points -> (k, 2) pixels (our convention), radial distortion applied."""
-    uv = cam[:, :2] / cam[:, 2:3]
-    k = radial_coefficients(cameras)
-    if k is not None:
-        r2 = np.sum(uv ** 2, axis=1, keepdims=True)
-        uv = uv * (1 + k[0] * r2 + k[1] * r2 ** 2)
-    K = cameras.K
-    return np.column_stack([K[0, 0] * uv[:, 0] + K[0, 1] * uv[:, 1] + K[0, 2], K[1, 1] * uv[:, 1] + K[1, 2]])
+    errors = np.empty(len(view))
+    for i, name in enumerate(names):
+        mine = view == i
+        errors[mine] = np.linalg.norm(cameras.project(name, points[track[mine]]) - xy[mine], axis=1)
+    return errors
 
 
 def _num(value) -> str:

@@ -9,7 +9,7 @@ import pycolmap
 import pytest
 
 from o3dface.calib.observations import Observations
-from o3dface.colmap_text import colmap_camera, project_camera, write_colmap_text
+from o3dface.colmap_text import colmap_camera, write_colmap_text
 from o3dface.errors import InputError
 from o3dface.io import Cameras, View
 
@@ -60,12 +60,11 @@ def test_radial_distortion_is_colmap_radial(result, tmp_path):
     points = points_of(result)
     names = list(cameras.views)
     s = result.sightings
-    cam = np.stack([np.einsum("ij,nj->ni", cameras.views[n].R, points[s.track[s.view == i]]) + cameras.views[n].t
-                    for i, n in enumerate(names)])
-    xy = np.vstack([project_camera(cameras, c) for c in cam])
     order = np.argsort(s.view, kind="stable")
+    xy = np.vstack([cameras.project(n, points[s.track[order][s.view[order] == i]]) for i, n in enumerate(names)])
     sightings = Observations(s.view[order], s.track[order], xy)
-    undistorted = np.vstack([cameras.project(n, points[s.track[s.view == i]]) for i, n in enumerate(names)])
+    undistorted = np.vstack([result.cameras.project(n, points[s.track[order][s.view[order] == i]])
+                             for i, n in enumerate(names)])
     assert np.abs(xy - undistorted).max() > 1.0  # the distortion is visible
     write_colmap_text(tmp_path, cameras, points, sightings)
     model = pycolmap.Reconstruction(str(tmp_path))
@@ -86,5 +85,3 @@ def test_camera_models_follow_the_intrinsics():
     skewed[0, 1] = 2.0
     with pytest.raises(InputError, match="skew"):
         colmap_camera(Cameras((640, 480), skewed, views))
-    with pytest.raises(InputError, match="distortion"):
-        colmap_camera(Cameras((640, 480), K, views, {"distortion": {"model": "fisheye", "k": [0.1]}}))

@@ -24,6 +24,7 @@ from o3dface.raycasting import mesh_scene
 from o3dface.report import BatchRow, batch_html, evaluation_page, subject_html
 from o3dface.report.overlay import overlay, silhouette_contours
 from o3dface.report.scene import BACKGROUND
+from o3dface.synth import SynthParams, load_subject, make_dataset
 from o3dface.transforms import Similarity
 
 from synthetic_result import synthetic_result
@@ -105,6 +106,30 @@ def test_outline_lies_on_the_heads_silhouette(written):
     K[1, 1] *= 1.05
     assert overlap(result.cameras) > 0.97
     assert overlap(replace(result.cameras, K=K)) < overlap(result.cameras) - 0.03
+
+
+def test_outline_follows_the_lens_distortion(tmp_path):
+    """Photos rendered through a barrel lens (synth's radial distortion): the outline drawn
+    through the calibrated lens covers the head; drawn as a pinhole, less so."""
+    from o3dface.capture.conditions import CaptureConditions
+    from o3dface.io import read_cameras
+    subject = load_subject("sample")
+    make_dataset(subject, tmp_path, SynthParams(views=3, yaw_deg=20.0, size=(320, 240),
+                                                capture=CaptureConditions(distortion=(-0.4, 0.0))))
+    cameras = read_cameras(tmp_path / "cameras.json")
+    assert cameras.distortion == (-0.4, 0.0)
+    name = sorted(cameras.views)[1]
+    head = np.any(read_image(tmp_path / "images" / name) < 250, axis=2)
+    scene = mesh_scene(subject.mesh)
+
+    def overlap(cameras) -> float:
+        drawn = np.zeros(head.shape, np.uint8)
+        cv2.fillPoly(drawn, [np.rint(c).astype(np.int32) for c in silhouette_contours(scene, cameras, name, cameras.size)], 1)
+        return (head & (drawn > 0)).sum() / (head | (drawn > 0)).sum()
+
+    pinhole = replace(cameras, extra={k: v for k, v in cameras.extra.items() if k != "distortion"})
+    assert overlap(cameras) > 0.99
+    assert overlap(pinhole) < overlap(cameras) - 0.02
 
 
 def test_overlay_measures_the_s1_reprojection_error(written):

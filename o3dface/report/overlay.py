@@ -2,7 +2,8 @@
 sees at once whether the calibration fits: the outline is the silhouette of the model ray
 cast with the calibrated camera (`raycasting`) at the overlay's resolution, S1's reconstructed points are circles,
 the measured (clicked and refined) S1 positions crosses. With radial distortion the
-outline and the points are distorted as the camera distorts them (`colmap_text.project_camera`).
+outline and the points are distorted as the camera distorts them (`io.Cameras.project`,
+`render.camera_rays`).
 Photos are downscaled to keep the page small.
 """
 from __future__ import annotations
@@ -13,11 +14,10 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from ..colmap_text import project_camera
 from ..errors import InputError
 from ..io import Cameras
 from ..raycasting import mesh_scene
-from ..render import extrinsic_matrix
+from ..render import camera_rays
 
 OUTLINE, REPROJECTED, MEASURED = (60, 220, 60), (235, 40, 40), (255, 230, 0)  # RGB
 
@@ -73,7 +73,7 @@ def overlay(scene: o3d.t.geometry.RaycastingScene, cameras: Cameras, view: str, 
 
     outline = [to_small(c) for c in silhouette_contours(scene, cameras, view, small)]
     cv2.polylines(image, [np.rint(c * 16).astype(np.int32) for c in outline], True, OUTLINE, 1, cv2.LINE_AA, shift=4)
-    projected = project_camera(cameras, np.asarray(s1, float).reshape(-1, 3) @ pose.R.T + pose.t)
+    projected = cameras.project(view, np.asarray(s1, float).reshape(-1, 3))
     _circles(image, to_small(projected), 4.0, REPROJECTED)
     _crosses(image, to_small(measured), 4.0, MEASURED)
     error = np.linalg.norm(projected[index] - measured, axis=1) if len(index) else np.zeros(0)
@@ -84,21 +84,16 @@ def overlay(scene: o3d.t.geometry.RaycastingScene, cameras: Cameras, view: str, 
 def silhouette_contours(scene: o3d.t.geometry.RaycastingScene, cameras: Cameras, view: str,
                         size: tuple[int, int]) -> list[np.ndarray]:
     """The outline of the model in `scene` seen from `view`, ray cast on a `size` (w, h)
-    grid over the photo: a list of (k, 2) polygons in the full-size photo's pixels (centres
-    at integers), distorted like the camera when it has distortion."""
-    w, h = cameras.size
-    scale = np.array([size[0] / w, size[1] / h])
+    grid over the photo through the camera's lens (`render.camera_rays`, with its
+    distortion): a list of (k, 2) polygons in the full-size photo's pixels (centres at integers)."""
+    scale = np.array([size[0] / cameras.size[0], size[1] / cameras.size[1]])
     K = cameras.K.copy()
     K[:2] *= scale[:, None]
-    K[:2, 2] = scale * (cameras.K[:2, 2] + 0.5)  # the grid's pixel centres, as Open3D puts them (render.py)
+    K[:2, 2] = scale * (cameras.K[:2, 2] + 0.5) - 0.5  # the grid's pixel centres at integers
     pose = cameras.views[view]
-    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-        o3d.core.Tensor(K), o3d.core.Tensor(extrinsic_matrix(pose.R, pose.t)), int(size[0]), int(size[1]))
-    hit = np.isfinite(scene.cast_rays(rays)["t_hit"].numpy())
+    hit = np.isfinite(scene.cast_rays(camera_rays(K, pose.R, pose.t, size, cameras.distortion))["t_hit"].numpy())
     contours, _ = cv2.findContours(hit.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    polygons = [(c.reshape(-1, 2) + 0.5) / scale - 0.5 for c in contours]
-    K_inv = np.linalg.inv(cameras.K)
-    return [project_camera(cameras, np.column_stack([c, np.ones(len(c))]) @ K_inv.T) for c in polygons]
+    return [(c.reshape(-1, 2) + 0.5) / scale - 0.5 for c in contours]
 
 
 def _circles(image: np.ndarray, centres: np.ndarray, radius: float, colour) -> None:
