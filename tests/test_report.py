@@ -176,7 +176,7 @@ def test_evaluation_page_shows_the_aligned_model_table1_and_the_heat_map(tmp_pat
 def test_batch_page_links_each_thumbnail_to_its_subject(written):
     _, _, files = written
     snapshot = read_image(files["snapshot_textured"])
-    rows = [BatchRow("alice", "alice/report.html", snapshot, {"face RMS": 0.0061, "focal px": 1432.0}),
+    rows = [BatchRow("alice", "alice/report.html", snapshot, {"face RMS": 0.0061, "focal px": 1430.0}),
             BatchRow("bob & co", "bob/report.html", snapshot[::2, ::2], {"face RMS": 0.0073})]
     page = batch_html(rows)
     found = tags(page)
@@ -186,7 +186,7 @@ def test_batch_page_links_each_thumbnail_to_its_subject(written):
     for src in images:
         thumb = cv2.imdecode(np.frombuffer(base64.b64decode(src.split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
         assert max(thumb.shape[:2]) <= 200
-    assert "bob &amp; co" in page and "0.0061" in page and "<td>1432</td>" in page
+    assert "bob &amp; co" in page and "0.0061" in page and "<td>1430</td>" in page
 
 
 def test_evaluate_command_writes_its_report(tmp_path):

@@ -190,10 +190,12 @@ def _cell(value) -> str:
 def _number(value: float) -> str:
     if value is None or not math.isfinite(value):
         return "–"
+    """Four significant digits (at least the units), trailing zeros after the point dropped."""
     magnitude = abs(value)
-    if magnitude == 0 or 0.01 <= magnitude < 1e5:
-        return f"{value:.{max(0, 3 - int(math.floor(math.log10(magnitude or 1))))}f}".rstrip("0").rstrip(".") or "0"
-    return f"{value:.3g}"
+    if not (magnitude == 0 or 0.01 <= magnitude < 1e5):
+        return f"{value:.3g}"
+    text = f"{value:.{max(0, 3 - math.floor(math.log10(magnitude or 1)))}f}"
+    return text.rstrip("0").rstrip(".") if "." in text else text
 
 
 def _text(value) -> str:
