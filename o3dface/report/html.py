@@ -123,7 +123,8 @@ body{font:15px/1.45 system-ui,sans-serif;margin:24px auto;max-width:1100px;paddi
 h1{font-size:24px;margin:0 0 4px}h2{font-size:18px;margin:28px 0 8px}.summary{color:#555;margin:0 0 16px}
 canvas#view3d{width:100%;height:560px;display:block;border:1px solid #ddd;border-radius:4px;touch-action:none}
 .layers{margin:6px 0}.layers label{margin-right:18px}
-.grid{display:flex;flex-wrap:wrap;gap:10px}figure{margin:0}figure img{display:block;max-width:100%;height:auto}
+.grid{display:flex;flex-wrap:wrap;gap:10px}.grid figure{flex:0 1 calc(33.33% - 7px)}.grid img{width:100%}
+figure{margin:0}figure img{display:block;max-width:100%;height:auto}
 figcaption{font-size:13px;color:#555}figure.wide{margin:16px 0}
 table{border-collapse:collapse;margin:4px 0 12px}td,th{border-bottom:1px solid #e4e4e4;padding:3px 12px 3px 0;text-align:left;vertical-align:middle}
 td.num{text-align:right;font-variant-numeric:tabular-nums}caption{text-align:left;font-weight:600;padding:0 0 4px}

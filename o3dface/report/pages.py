@@ -70,7 +70,7 @@ def calibration_table(cameras: Cameras, report: dict) -> Table:
     calibration = report.get("calibration") or {}
     rows = [("focal length", f"{K[0, 0]:.2f} px" + ("" if np.isclose(K[0, 0], K[1, 1]) else f" x, {K[1, 1]:.2f} px y")),
             ("principal point", f"({K[0, 2]:.1f}, {K[1, 2]:.1f}) px"),
-            ("image size", f"{cameras.size[0]} x {cameras.size[1]}"), ("views", len(cameras.views))]
+            ("image size", f"{cameras.size[0]} x {cameras.size[1]}"), ("views", str(len(cameras.views)))]
     if "reprojection_rmse_px" in extra:
         rows.append(("reprojection RMSE", f"{extra['reprojection_rmse_px']:.3f} px"))
     if calibration.get("focal_selfcalib_px") is not None:
