@@ -23,7 +23,9 @@ from o3dface.pipeline import write_outputs
 from o3dface.raycasting import mesh_scene
 from o3dface.report import BatchRow, batch_html, evaluation_page, subject_html
 from o3dface.report.overlay import overlay, silhouette_contours
-from o3dface.report.scene import BACKGROUND
+from o3dface.errors import OutputError
+from o3dface.report.inline import link_module
+from o3dface.report.scene import BACKGROUND, frustum_lines
 from o3dface.synth import SynthParams, load_subject, make_dataset
 from o3dface.transforms import Similarity
 
@@ -198,3 +200,27 @@ def test_evaluate_command_writes_its_report(tmp_path):
                  "--landmarks", str(tmp_path / "landmarks.json"), "--out", str(tmp_path / "eval")]) == 0
     page = (tmp_path / "eval" / "report.html").read_text()
     assert "Table 1" in page and "Error heat map" in page and 'id="o3dface-scene"' in page
+
+
+def test_linker_turns_module_imports_and_exports_into_objects():
+    source = '/* licence */ import{a as b,c}from"./x.js";export{e,f as g}from"./x.js";const h=b+c;export{h as i};'
+    linked = link_module(source, {"./x.js": "X"}, "m.js")
+    assert "const {a: b, c: c} = X;" in linked and "return {e: X.e, g: X.f, i: h};" in linked
+    with pytest.raises(OutputError, match="not vendored"):
+        link_module('import{a}from"./y.js";export{a};', {"./x.js": "X"}, "m.js")
+    with pytest.raises(OutputError, match="module syntax"):
+        link_module('const a=1;export{a};import{b}from"./x.js";export{b as c};', {"./x.js": "X"}, "m.js")
+
+
+def test_frusta_start_at_the_camera_centres_and_end_on_the_image_corners(written):
+    _, result, _ = written
+    cameras = result.cameras
+    target = np.asarray(result.mesh.vertices).mean(axis=0)
+    lines = frustum_lines(cameras, target, 0.2).reshape(len(cameras.views), 8, 2, 3)
+    w, h = cameras.size
+    for (name, view), segments in zip(cameras.views.items(), lines):
+        np.testing.assert_allclose(segments[:4, 0], np.repeat(view.centre[None], 4, 0), atol=1e-9)
+        corners = cameras.project(name, segments[:4, 1])
+        np.testing.assert_allclose(corners, [[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]], atol=1e-6)
+        depth = (segments[:4, 1] @ view.R.T + view.t)[:, 2]
+        np.testing.assert_allclose(depth, 0.2 * np.linalg.norm(target - view.centre))
