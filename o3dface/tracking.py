@@ -48,7 +48,12 @@ class TrackingParams:
     the S1 hull grown by 0.6: more points on weak skin texture (forehead, cheeks), where
     the deformation otherwise keeps the generic head's shape (the demo's face RMS against
     the scan, aligned by the cameras: 0.0117 with 3e-4, 6 px, 0.45; 0.0057 with these).
-    clahe: CLAHE clip limit (0 = off)."""
+    contrast_px: the images are tracked after local contrast normalisation in a Gaussian
+    window of this std (`normalised_contrast`): shading from a light fixed in the room
+    changes from view to view and is smooth, skin texture is fine. Measured on the sample
+    (9 views, 1024²), against CLAHE: 5,530 tracks of 4.3 views on plain renders (CLAHE:
+    3,520 of 4.0) and 5,290 of 3.8 under a room light (CLAHE: 1,300 of 2.6, the Harris
+    threshold set by highlights and the skin's texture weak in the shade)."""
     max_corners: int = 4000
     quality: float = 1e-4
     min_distance_px: float = 4.0
@@ -68,12 +73,13 @@ class TrackingParams:
     weight_sigma: float = 0.25
     max_refine_px: float = 2.0
     refine_iterations: int = 5
-    clahe: float = 2.0
+    contrast_px: float = 8.0
 
     def check(self) -> None:
         if (self.max_corners < 1 or self.window_px < 5 or self.levels < 0 or self.patch_px < 3
                 or self.neighbours < 2 or self.refine_neighbours < 3 or self.refine_iterations < 1 or min(
-                    self.max_back_px, self.band_px, self.min_distance_px, self.weight_sigma, self.max_refine_px) <= 0):
+                    self.max_back_px, self.band_px, self.min_distance_px, self.weight_sigma, self.max_refine_px,
+                    self.contrast_px) <= 0):
             raise InputError("TrackingParams", "max_corners >= 1, window_px >= 5, levels >= 0, "
                                                "patch_px >= 3, neighbours >= 2, refine_neighbours >= 3, "
                                                "refine_iterations >= 1 and positive distances are required")
@@ -102,7 +108,7 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
     from the middle outwards: each seeds the corners not already near a track's sighting
     there and follows them towards both ends of the turn."""
     params.check()
-    images = equalised(grey, params.clahe)
+    images = normalised_contrast(grey, params.contrast_px * scale)
     masks = [face_mask(g.shape, xy, params.margin) for g, xy in zip(grey, s1_xy)]
     n = len(images)
     positions, seeds, strength = np.full((0, n, 2), np.nan), np.zeros(0, np.int64), np.zeros(0)
@@ -208,6 +214,21 @@ def equalised(grey: list, clahe: float) -> list:
         equaliser = cv2.createCLAHE(clipLimit=clahe, tileGridSize=(8, 8))
         images = [equaliser.apply(g) for g in images]
     return images
+
+
+def normalised_contrast(grey: list, sigma_px: float, gain: float = 40.0, floor: float = 2.0) -> list:
+    """uint8 grey images after local contrast normalisation, (I - μ) / (σ + floor) about
+    mid-grey, with μ and σ the Gaussian-weighted (std `sigma_px`) local mean and standard
+    deviation: smooth shading and exposure drop out, fine texture stays, at one contrast
+    from the lit to the shaded side of the face. `floor` (grey levels) keeps flat areas'
+    noise from being raised to full contrast."""
+    out = []
+    for g in grey:
+        g = np.asarray(g, np.float32)
+        detail = g - cv2.GaussianBlur(g, (0, 0), sigma_px)
+        spread = np.sqrt(cv2.GaussianBlur(detail * detail, (0, 0), sigma_px))
+        out.append(np.clip(np.rint(128.0 + gain * detail / (spread + floor)), 0, 255).astype(np.uint8))
+    return out
 
 
 def affine_prediction(s1_a: dict, s1_b: dict) -> np.ndarray | None:
