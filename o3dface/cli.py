@@ -26,6 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        _check_out(args)
         return args.run(args) or 0
     except (InputError, OutputError) as e:
         print(f"o3dface: error: {e}", file=sys.stderr)
@@ -33,6 +34,14 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as e:  # a renderer that timed out or failed
         print(f"o3dface: error: {e}", file=sys.stderr)
         return 1
+
+
+def _check_out(args) -> None:
+    """--out must be writable as what the command makes (a folder, or calibrate's file)
+    before any work is done."""
+    from .io import check_output_file, check_output_folder
+    if getattr(args, "out", None) is not None:
+        (check_output_file if getattr(args, "out_is_file", False) else check_output_folder)(args.out)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -132,7 +141,7 @@ def add_calibrate(commands) -> None:
     p.add_argument("--free-principal-point", action="store_true",
                    help="estimate the principal point too (default: held at the image centre) and report "
                         "how well it is determined")
-    p.set_defaults(run=run_calibrate)
+    p.set_defaults(run=run_calibrate, out_is_file=True)
 
 
 def run_calibrate(args) -> int:

@@ -88,7 +88,7 @@ def atomic_path(path: str | Path, protect: tuple[Path, ...] = ()) -> Iterator[Pa
     """
     path = Path(path)
     refuse_overwrite(path, protect)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_output_folder(path.parent)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     os.chmod(tmp, 0o644)  # mkstemp makes it private; outputs are ordinary files
@@ -119,6 +119,41 @@ def refuse_overwrite(path: str | Path, protect) -> None:
         p = Path(p).resolve()
         if target == p or (p.is_dir() and p in target.parents):
             raise OutputError(f"{path}: refusing to write over the input {p}")
+
+
+def check_output_folder(path: str | Path) -> None:
+    """Raise OutputError unless `path` can be an output folder: an existing folder, or
+    one that can be made (no part of it is a file). Cheap; the command line runs it on
+    --out before any work."""
+    path = Path(path)
+    _no_file_among(path, (path, *path.parents))
+
+
+def check_output_file(path: str | Path) -> None:
+    """Raise OutputError unless `path` can be written as a file: not a folder, and its
+    folder can be made (no part of it is a file)."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{path}: is a folder; name the file to write")
+    _no_file_among(path, path.parents)
+
+
+def _no_file_among(path: Path, parts) -> None:
+    """OutputError naming `path` when the first of `parts` (it and its parents, deepest
+    first) that exists is not a folder."""
+    for part in parts:
+        if part.exists():
+            if not part.is_dir():
+                raise OutputError(f"{path}: exists and is not a folder" if part == path
+                                  else f"{path}: {part} exists and is not a folder")
+            return
+
+
+def make_output_folder(path: str | Path) -> Path:
+    """`check_output_folder`, then create `path` with its parents."""
+    check_output_folder(path)
+    Path(path).mkdir(parents=True, exist_ok=True)
+    return Path(path)
 
 
 def write_text(path: str | Path, text: str, protect=()) -> Path:
@@ -450,7 +485,7 @@ def write_mesh(path: str | Path, mesh: o3d.geometry.TriangleMesh, protect=()) ->
 def _write_obj(path: Path, mesh, protect) -> Path:
     """OBJ + MTL + texture, each renamed into place; the OBJ last, so it never names a missing file."""
     refuse_overwrite(path, protect)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_output_folder(path.parent)
     with tempfile.TemporaryDirectory(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent) as tmpdir:
         staged = Path(tmpdir) / path.name
         if not o3d.io.write_triangle_mesh(str(staged), mesh, write_ascii=True):

@@ -20,8 +20,8 @@ import numpy as np
 import open3d as o3d
 
 from .errors import InputError, OutputError
-from .io import (Cameras, Features, Landmarks, View, read_landmarks, read_mesh, write_cameras,
-                 write_features, write_image, write_landmarks, write_mesh)
+from .io import (Cameras, Features, Landmarks, View, check_output_folder, read_landmarks, read_mesh,
+                 write_cameras, write_features, write_image, write_landmarks, write_mesh)
 from .labels import LABELS
 from .raycasting import first_hits, mesh_scene
 from .render import RenderParams, intrinsics, orbit_pose, raycast
@@ -192,8 +192,7 @@ def visible_clicks(landmarks: Landmarks, cameras: Cameras, view: str, scene: o3d
 def prepare_output_folder(out: Path, views: int) -> None:
     """Refuse a path that is a file, or a non-empty folder that is not a previous synth
     output; in a previous output, remove the view images this run will not rewrite."""
-    if out.exists() and not out.is_dir():
-        raise OutputError(f"{out}: exists and is not a folder")
+    check_output_folder(out)
     if not out.exists():
         return
     entries = {p.name for p in out.iterdir()}

@@ -65,3 +65,30 @@ def test_render_writes_snapshots(tmp_path, capsys):
     o3d.io.write_triangle_mesh(str(mesh_path), o3d.geometry.TriangleMesh.create_sphere(1.0, 12))
     assert main(["render", str(mesh_path), "--out", str(tmp_path / "s"), "--size", "32x32", "--backend", "raycast"]) == 0
     assert sorted(p.name for p in (tmp_path / "s").iterdir()) == ["front.png", "profile.png", "three_quarter.png"]
+
+
+@pytest.mark.parametrize("command", [
+    ["reconstruct", "DATA"], ["evaluate", "DATA/head.ply", "--scan", "DATA/scan.ply", "--landmarks", "DATA/l.json"],
+    ["synth", "--subject", "sample"], ["calibrate", "DATA"], ["render", "DATA/head.obj"], ["demo"]])
+@pytest.mark.parametrize("where", ["file", "inside_file"])
+def test_out_that_is_a_file_is_refused_before_any_work(tmp_path, capsys, command, where):
+    """--out naming an existing file (or a path under one) is one line and exit code 2, checked
+    before any input is read: the inputs named here do not even exist. The file is untouched."""
+    existing = tmp_path / "taken"
+    existing.write_text("keep")
+    out = existing if where == "file" else existing / "sub" / "out"
+    if command[0] == "calibrate" and where == "inside_file":
+        out = existing / "cameras.json"
+    argv = [part.replace("DATA", str(tmp_path / "data")) for part in command] + ["--out", str(out)]
+    line = _one_line_error(capsys, argv)
+    if command[0] == "calibrate" and where == "file":
+        assert "data" in line  # a file is what calibrate writes: the missing input is the error
+    else:
+        assert line.endswith(f"{out}: exists and is not a folder" if out == existing
+                             else f"{out}: {existing} exists and is not a folder")
+    assert existing.read_text() == "keep"
+
+
+def test_calibrate_out_that_is_a_folder_is_refused(tmp_path, capsys):
+    line = _one_line_error(capsys, ["calibrate", str(tmp_path / "data"), "--out", str(tmp_path)])
+    assert f"{tmp_path}: is a folder" in line
