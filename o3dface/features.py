@@ -5,8 +5,8 @@ view (`tracking`, the default: tracks span most views) or from the paper's match
 Harris corners matched between neighbouring views by NCC along the epipolar band with
 disparity consistency, chained into tracks across views.
 
-Views are taken in the order of their names, which must follow the head's turn
-(neighbouring names = neighbouring yaws), as `o3dface synth` writes them. Pixels
+Views are taken in the order of the head's turn, found from the S1 clicks
+(`view_order.turning_order`): the file names need not follow it. Pixels
 follow DESIGN.md (OpenCV, origin at the top-left pixel's centre). Patch sizes and
 S2 distances are given for a 1024-pixel image and scaled with max(w, h) / 1024.
 """
@@ -26,6 +26,7 @@ from .io import Features
 from .tracking import (TrackingParams, TrackingReport, affine_prediction, clicks_by_view, consistent_disparity,
                        epipolar_distance, equalised, face_mask, fundamental_magsac, harris_corners,
                        ncc_patches, shared_clicks, track_points)
+from .view_order import turning_order
 
 BASE_SIZE_PX = 1024.0
 
@@ -129,10 +130,11 @@ class TrackParams:
 @dataclass(frozen=True)
 class TrackReport:
     """What `build_tracks` did: S1 and S2 reports (a TrackingReport or a MatchReport),
-    timings {stage: seconds}."""
+    timings {stage: seconds}, `views` the view names in the turning order taken."""
     clicks: ClickReport
     s2: TrackingReport | MatchReport
     timings: dict = field(default_factory=dict)
+    views: list = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -174,7 +176,7 @@ def build_tracks(images: dict, features: Features, params: TrackParams = TrackPa
     return Tracks(np.concatenate([np.asarray(view, np.int64), s2.view]),
                   np.concatenate([np.asarray(track, np.int64), s2.track + len(labels)]),
                   np.vstack([np.array(xy), s2.xy]), labels + s2.labels, s2.views,
-                  TrackReport(clicks, s2_report, timings))
+                  TrackReport(clicks, s2_report, timings, list(s2.views)))
 
 
 def refine_clicks(images: dict, features: Features, *, params: ClickParams = ClickParams()) -> Features:
@@ -242,7 +244,8 @@ def match_points_report(images: dict, s1: Features, *,
 
 
 def check_inputs(images: dict, features: Features) -> tuple[list, list]:
-    """Validate images and clicks; return the view names in order and {name: (h, w) float32 grey}.
+    """Validate images and clicks; return the view names in turning order
+    (`view_order.turning_order`) and {name: (h, w) float32 grey}.
     Raises InputError naming the view or label that is wrong."""
     if not isinstance(images, dict) or len(images) < 2:
         raise InputError("images", "need a dict of at least two views {name: (h, w, 3) uint8}")
@@ -268,7 +271,7 @@ def check_inputs(images: dict, features: Features) -> tuple[list, list]:
             if not (-0.5 <= x <= w - 0.5 and -0.5 <= y <= h - 0.5):
                 raise InputError(f"features.{label}.{view}", f"({x:g}, {y:g}) lies outside the {w}x{h} image")
     grey = {n: cv2.cvtColor(np.asarray(images[n], np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32) for n in names}
-    return names, grey
+    return turning_order(features, names), grey
 
 
 # ---------------------------------------------------------------- S1 helpers

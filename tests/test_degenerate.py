@@ -51,3 +51,16 @@ def test_a_focal_length_the_views_do_not_pin_down_is_refused(capsys, tmp_path, s
     err = capsys.readouterr().err.strip()
     assert "moved the focal length" in err and "\n" not in err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_view_that_too_few_points_reach_is_refused_not_a_linalg_traceback():
+    """A view seeing 7 of the 300 points left its bundle adjustment singular
+    (numpy.linalg.LinAlgError escaped calibrate); it is a DegenerateInputError now."""
+    from o3dface.calib.simulate import SceneParams, make_scene
+    scene = make_scene(SceneParams(noise_px=0.3))
+    obs = scene.observations
+    keep = np.ones(len(obs.view), bool)
+    keep[np.flatnonzero(obs.view == 8)[7:]] = False
+    starved = Observations.from_arrays(obs.view[keep], obs.track[keep], obs.xy[keep])
+    with pytest.raises(DegenerateInputError, match="singular"):
+        calibrate(starved, scene.image_size)

@@ -63,16 +63,49 @@ def test_model_projects_onto_the_face_and_matches_the_scan(run):
     """The written head is in the cameras' frame: aligned by camera centres only (no ICP),
     its face-region RMS against the scan is small (loose bound for this small setting)."""
     root, result, *_ = run
-    truth = read_cameras(root / "ds" / "cameras.json")
+    assert _camera_aligned_rms(result, root / "ds") < 0.04
+
+
+def test_views_renamed_in_shuffled_order_reconstruct_as_well(run, tmp_path):
+    """The same images renamed IMG_1000... in shuffled order (and features.json with
+    them): the turn is found from the clicks, so the head is as good as from the ordered
+    names (face RMS within 10 %), and the outputs keep the user's names."""
+    import shutil
+    root, result, *_ = run
+    names = sorted(p.name for p in (root / "ds" / "images").iterdir())
+    renamed = {n: f"IMG_{1000 + int(k)}.png" for n, k in zip(names, np.random.default_rng(1).permutation(len(names)))}
+    (tmp_path / "ds" / "images").mkdir(parents=True)
+    for old, new in renamed.items():
+        shutil.copy(root / "ds" / "images" / old, tmp_path / "ds" / "images" / new)
+    features = json.loads((root / "ds" / "features.json").read_text())
+    features["features"] = {label: {renamed[v]: xy for v, xy in per_view.items()}
+                            for label, per_view in features["features"].items()}
+    (tmp_path / "ds" / "features.json").write_text(json.dumps(features))
+    shuffled = reconstruct(tmp_path / "ds" / "images", tmp_path / "ds" / "features.json", params=PARAMS,
+                           progress=lambda message: None)
+    assert set(shuffled.cameras.views) == set(renamed.values())
+    turn = [renamed[n] for n in names]
+    assert shuffled.report["features"].views in (turn, turn[::-1])
+    back = {new: old for old, new in renamed.items()}
+    shuffled.cameras = type(shuffled.cameras)(shuffled.cameras.size, shuffled.cameras.K,
+                                              {back[v]: view for v, view in shuffled.cameras.views.items()})
+    ordered, measured = _camera_aligned_rms(result, root / "ds"), _camera_aligned_rms(shuffled, root / "ds")
+    assert measured <= 1.1 * ordered
+
+
+def _camera_aligned_rms(result, dataset) -> float:
+    """Face-region RMS (scan to model, normalised) of `result` aligned to the dataset's
+    scan by the camera centres only (no ICP), as the independent check measures it."""
+    truth = read_cameras(dataset / "cameras.json")
     views = sorted(truth.views)
     to_truth = fit_similarity(np.array([result.cameras.views[v].centre for v in views]),
                               np.array([truth.views[v].centre for v in views]))
-    model = read_mesh(root / "out" / "head.ply")
+    model = o3d.geometry.TriangleMesh(result.mesh)
     model.vertices = o3d.utility.Vector3dVector(to_truth.apply(np.asarray(model.vertices)))
-    scan, lm = read_mesh(root / "ds" / "scan.ply"), read_landmarks(root / "ds" / "landmarks.json")
+    scan, lm = read_mesh(dataset / "scan.ply"), read_landmarks(dataset / "landmarks.json")
     model_lm = {k: to_truth.apply(v[None])[0] for k, v in result.landmarks.items()}
     measured = evaluate(model, model_lm, scan, lm.points, lm.head_height, EvaluationParams(samples=50_000, refine=False))
-    assert measured.scan_to_model.rms < 0.04
+    return measured.scan_to_model.rms
 
 
 def test_resume_reuses_finished_stages(run):

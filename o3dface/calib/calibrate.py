@@ -99,9 +99,19 @@ def calibrate(observations: Observations, image_size: tuple[int, int], *,
     observations: pixel sightings (see `Observations.from_arrays`); image_size (w, h)
     pixels. Raises `DegenerateInputError` for too few views or points, collinear or
     coplanar points, or too little rotation; `InputError` for malformed input."""
+    _check_counts(observations, params)
+    try:
+        return _calibrate(observations, image_size, params)
+    except np.linalg.LinAlgError as error:
+        raise DegenerateInputError("observations", f"a singular system in the calibration ({error}): the "
+                                   "views do not determine the cameras (too few points shared between "
+                                   "views, too little rotation, or views that are not one turning head)"
+                                   ) from None
+
+
+def _calibrate(observations: Observations, image_size, params: CalibrationParams) -> Calibration:
     timings, clock = {}, time.perf_counter()
     frame = ImageFrame.of(image_size)
-    _check_counts(observations, params)
     every = observations.with_xy(frame.normalise(observations.xy))
     core = _first_tracks(every, params.max_tracks)
     on_core = core[every.track]
