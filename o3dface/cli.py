@@ -216,7 +216,8 @@ def _evaluate(model_path: Path, model_landmarks: Path, scan_path: Path, scan_lan
     from .io import read_landmarks, read_mesh
     model, scan = read_mesh(model_path), read_mesh(scan_path)
     model_lm, scan_lm = read_landmarks(model_landmarks), read_landmarks(scan_landmarks)
-    result = evaluate(model, model_lm.points, scan, scan_lm.points, scan_lm.head_height)
+    result = evaluate(model, model_lm.points, scan, scan_lm.points, scan_lm.head_height,
+                      source=f"{model_path} against {scan_path}")
     protect = (model_path, model_landmarks, scan_path, scan_landmarks)
     return result, write_evaluation(result, model, scan, scan_lm.points, out, protect)
 

@@ -8,10 +8,18 @@ align by the cameras, as an independent check does).
 
 All figures are in normalised units: the scan is scaled so that the head height (top of
 the scan minus the chin's y, or `head_height` of a face mask) is 2, as in Table 1.
+
+The alignment is checked, not trusted: the labels' RMS residual (normalised) after the
+similarity and after the ICP are measured and kept. An ICP that moves the labels away
+from the scan's by more than it may (a face mask wound inwards, or cut so that the ICP
+slides off it, turned a head 65-80° away from the similarity's alignment) is dropped for
+the similarity; a similarity whose labels miss the scan's by more than a head can be off
+is refused. Face regions wound away from the viewer (-z, as some tools write face masks)
+are turned towards it, since Table 1 and the face region read the facets' facing.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import open3d as o3d
@@ -34,12 +42,41 @@ REGIONS = ("eyes", "mouth", "cheeks")
 class EvaluationParams:
     """face_radius: the face region is the surface within face_radius x the outer-eye
     distance of the point between nose tip and nose bridge, facing +z.
-    samples: surface samples per distance direction. refine: run the rigid ICP."""
+    samples: surface samples per distance direction. refine: run the rigid ICP.
+    icp_label_slack: the ICP is kept while it leaves the labels' RMS residual within
+    max(2x, + this) of the similarity's (normalised units; labels are approximate, so a
+    right ICP moves them a little: measured 0.001-0.004 on reconstructions of the sample
+    and on the generic head, 0.025 for a sphere cap slid back by it, 0.26-0.53 for ICPs
+    that turned off a face mask). max_label_rms: a similarity leaving a larger residual
+    is refused (the generic head, another person's shape, leaves 0.04 on the sample)."""
     face_radius: float = 1.1
     samples: int = 200_000
     refine: bool = True
     icp_iterations: int = 50
     seed: int = 0
+    icp_label_slack: float = 0.05
+    max_label_rms: float = 0.2
+
+    def check(self) -> None:
+        if not (self.face_radius > 0 and self.samples >= 1 and self.icp_iterations >= 1
+                and self.icp_label_slack >= 0 and self.max_label_rms > 0):
+            raise InputError("EvaluationParams", "face_radius, samples, icp_iterations and max_label_rms "
+                                                 "must be positive, icp_label_slack non-negative")
+
+
+@dataclass(frozen=True)
+class AlignmentCheck:
+    """The labels' RMS residual (normalised) after the label similarity and after the
+    ICP (nan when not run), the ICP's rotation away from the similarity (degrees), which
+    alignment was used ("icp" or "similarity"), the labels measured, and whether the
+    scan's or the model's face region was rewound to face the viewer."""
+    label_rms_similarity: float
+    label_rms_icp: float
+    icp_rotation_deg: float
+    used: str
+    labels: int
+    scan_rewound: bool = False
+    model_rewound: bool = False
 
 
 @dataclass(frozen=True)
@@ -72,21 +109,32 @@ class Evaluation:
     alignment: Similarity
     normalisation: float
     model_errors: np.ndarray = field(repr=False)
+    alignment_check: AlignmentCheck | None = None
 
     def summary(self) -> dict:
         return {"table1_mean_abs_dz": self.table, "table1_points": self.table_counts,
                 "scan_to_model": vars(self.scan_to_model), "model_to_scan": vars(self.model_to_scan),
                 "hausdorff": self.hausdorff, "normalisation": self.normalisation,
-                "alignment": self.alignment.as_dict()}
+                "alignment": self.alignment.as_dict(),
+                "alignment_check": None if self.alignment_check is None else vars(self.alignment_check)}
 
 
 def evaluate(model: o3d.geometry.TriangleMesh, model_landmarks: dict[str, np.ndarray],
              scan: o3d.geometry.TriangleMesh, scan_landmarks: dict[str, np.ndarray],
-             head_height: float | None = None, params: EvaluationParams = EvaluationParams()) -> Evaluation:
+             head_height: float | None = None, params: EvaluationParams = EvaluationParams(),
+             source: str | None = None) -> Evaluation:
     """Align `model` to `scan`, then measure Table 1's depth errors and the face-region
-    surface distances both ways. Landmarks: label -> (3,) position, each mesh's units."""
+    surface distances both ways. Landmarks: label -> (3,) position, each mesh's units.
+    source: what to name in errors (e.g. "head.ply against scan.ply")."""
+    params.check()
     norm = normalisation(scan, scan_landmarks, head_height)
-    alignment = align(model, model_landmarks, scan, scan_landmarks, params)
+    scan_lm = {k: np.asarray(v, float) for k, v in scan_landmarks.items()}
+    centre, radius = face_region(scan_lm, params.face_radius)
+    scan, scan_rewound = facing_viewer(scan, centre, radius)
+    rough = align(model, model_landmarks, scan, scan_lm, replace(params, refine=False))
+    model, model_rewound = facing_viewer(model, rough.inverse().apply(centre[None])[0], radius / rough.scale, rough.R)
+    alignment, check = checked_alignment(model, model_landmarks, scan, scan_lm, norm, params, source)
+    check = replace(check, scan_rewound=scan_rewound, model_rewound=model_rewound)
     model_v = alignment.apply(np.asarray(model.vertices)) * norm
     scan_v = np.asarray(scan.vertices) * norm
     lm = {k: np.asarray(v, float) * norm for k, v in scan_landmarks.items()}
@@ -99,7 +147,7 @@ def evaluate(model: o3d.geometry.TriangleMesh, model_landmarks: dict[str, np.nda
     m2s = _face_distances(model_n, scan_scene, centre, radius, params)
     vertex_err = scan_scene.compute_distance(float_tensor(model_v)).numpy().astype(float)
     return Evaluation(table, counts, DistanceStats.of(s2m), DistanceStats.of(m2s),
-                      float(max(s2m.max(), m2s.max())), alignment, norm, vertex_err)
+                      float(max(s2m.max(), m2s.max())), alignment, norm, vertex_err, check)
 
 
 def normalisation(scan, landmarks, head_height: float | None = None) -> float:
@@ -122,6 +170,47 @@ def face_region(landmarks: dict[str, np.ndarray], factor: float) -> tuple[np.nda
         raise InputError(None, f"landmarks lack {', '.join(missing)} for the face region")
     centre = (landmarks["nose_tip"] + landmarks["nose_bridge"]) / 2
     return centre, factor * float(np.linalg.norm(landmarks["right_eye_outer"] - landmarks["left_eye_outer"]))
+
+
+def checked_alignment(model, model_landmarks, scan, scan_landmarks, norm: float, params: EvaluationParams,
+                      source: str | None = None) -> tuple[Similarity, AlignmentCheck]:
+    """`align`, checked at the labels (see the module docstring): the ICP's result when it
+    keeps the labels' RMS residual (normalised by `norm`) within max(2x, +icp_label_slack)
+    of the similarity's, else the similarity; InputError naming `source` when even the
+    similarity misses by more than max_label_rms."""
+    shared = sorted(set(model_landmarks) & set(scan_landmarks))
+    similarity = align(model, model_landmarks, scan, scan_landmarks, replace(params, refine=False))
+    A = np.array([model_landmarks[k] for k in shared], float)
+    B = np.array([scan_landmarks[k] for k in shared], float)
+    label_rms = lambda sim: float(np.sqrt(np.mean(np.sum((sim.apply(A) - B) ** 2, axis=1))) * norm)
+    before = label_rms(similarity)
+    if not before <= params.max_label_rms:
+        raise InputError(source, f"the model's labels miss the scan's by {before:.3f} (RMS, head height 2; "
+                                 f"at most {params.max_label_rms} is plausible) after the best similarity: "
+                                 "the landmarks do not belong to these meshes, or are in other units or labels")
+    if not params.refine:
+        return similarity, AlignmentCheck(before, float("nan"), float("nan"), "similarity", len(shared))
+    refined = align(model, model_landmarks, scan, scan_landmarks, params)
+    after = label_rms(refined)
+    turn = refined.R @ similarity.R.T
+    degrees = float(np.degrees(np.arccos(np.clip((np.trace(turn) - 1) / 2, -1.0, 1.0))))
+    keep = after <= max(2.0 * before, before + params.icp_label_slack)
+    return (refined if keep else similarity), AlignmentCheck(before, after, degrees, "icp" if keep else "similarity",
+                                                             len(shared))
+
+
+def facing_viewer(mesh: o3d.geometry.TriangleMesh, centre: np.ndarray, radius: float,
+                  R: np.ndarray = np.eye(3)) -> tuple[o3d.geometry.TriangleMesh, bool]:
+    """`mesh`, with its triangles' winding reversed when its face region (triangles within
+    `radius` of `centre`, mesh units) faces away from the viewer on the whole (area-weighted
+    normal along -z once turned by `R` into the scan's frame); and whether it was."""
+    V, T = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    corners = V[T]
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])  # length: twice the area
+    near = np.linalg.norm(corners.mean(axis=1) - centre, axis=1) < radius
+    if not (normals[near] @ R[2]).sum() < 0:
+        return mesh, False
+    return make_mesh(V, T[:, ::-1]), True
 
 
 def align(model, model_landmarks, scan, scan_landmarks, params: EvaluationParams) -> Similarity:

@@ -138,3 +138,58 @@ def test_evaluation_is_written_with_its_pictures(tmp_path, result):
     assert sheet.shape[0] == 2 * 480 and sheet.shape[1] == 3 * 480
     assert (sheet < 250).any(axis=2).mean() > 0.05, "the sheet shows the meshes"
     assert "Eyes" in table1(result) and f"{result.scan_to_model.rms:.4f}" in table1(result)
+
+
+def _face_mask_in_metres(inwards: bool):
+    """The sample's scan cut to a face mask (chin to above the brows, in front of the
+    ears; about 2,400 vertices), scaled to metres, with its landmarks and head height."""
+    from o3dface.filters.quality import make_mesh
+    from o3dface.io import read_landmarks, read_mesh
+    from o3dface.synth import SAMPLE_DIR
+    scan, lm = read_mesh(SAMPLE_DIR / "scan.ply"), read_landmarks(SAMPLE_DIR / "landmarks.json")
+    V, T = np.asarray(scan.vertices), np.asarray(scan.triangles)
+    p = lm.points
+    top = p["right_eye_outer"][1] + 0.8
+    keep = (V[:, 1] > p["chin"][1] - 0.05) & (V[:, 1] < top) & (V[:, 2] > 1.2) & (np.abs(V[:, 0]) < 1.5)
+    T = T[keep[T].all(axis=1)]
+    used = np.unique(T)
+    index = np.full(len(V), -1)
+    index[used] = np.arange(len(used))
+    metres = 0.23 / lm.head_height
+    mask = make_mesh(V[used] * metres, index[T][:, ::-1] if inwards else index[T])
+    return scan, p, mask, {k: v * metres for k, v in p.items()}, lm.head_height * metres, metres
+
+
+@pytest.mark.parametrize("inwards", [False, True])
+def test_a_face_mask_in_metres_is_measured_whichever_way_it_is_wound(inwards):
+    """The full scan (scan units) against a face mask cut from it (metres): the same
+    surface, so the alignment is the unit change and the errors are nil. Wound inwards,
+    the mask once sent the ICP 80 degrees off and left Table 1 without points."""
+    model, model_lm, mask, mask_lm, height, metres = _face_mask_in_metres(inwards)
+    result = evaluate(model, model_lm, mask, mask_lm, height, EvaluationParams(samples=30_000))
+    assert result.alignment.scale == pytest.approx(metres, rel=1e-3)
+    assert np.degrees(np.arccos((np.trace(result.alignment.R) - 1) / 2)) < 0.5
+    assert min(result.table_counts.values()) >= 9 and max(result.table.values()) < 0.005  # the generic head: 0.02-0.03
+    assert result.scan_to_model.rms < 0.005
+    check = result.summary()["alignment_check"]
+    assert check["used"] == "icp" and check["scan_rewound"] == inwards
+    assert check["label_rms_similarity"] < 1e-6 and check["label_rms_icp"] < 0.01
+
+
+def test_an_icp_that_pulls_the_labels_off_gives_way_to_the_similarity():
+    """The model's surface lies 1.5 units to the side of its labels: the ICP slides (and
+    turns) the surface onto the scan and the labels off theirs; the labels' fit wins."""
+    lm = landmarks(R_SCAN)
+    model = moved(sphere(R_SCAN, 60), Similarity(1.0, np.eye(3), np.array([1.5, 0.0, 0.0])))
+    result = evaluate(model, lm, sphere(R_SCAN, 60), lm, params=EvaluationParams(samples=20_000))
+    check = result.alignment_check
+    assert check.used == "similarity" and check.icp_rotation_deg > 5
+    assert check.label_rms_icp > check.label_rms_similarity + EvaluationParams().icp_label_slack
+    np.testing.assert_allclose(result.alignment.matrix(), np.eye(4), atol=1e-9)
+
+
+def test_labels_that_fit_no_similarity_are_refused_naming_the_files():
+    lm = landmarks(R_SCAN)
+    scrambled = dict(zip(lm, np.roll(np.array(list(lm.values())), 3, axis=0)))
+    with pytest.raises(InputError, match=r"model\.ply against scan\.ply: the model's labels miss"):
+        evaluate(sphere(R_SCAN, 20), scrambled, sphere(R_SCAN, 20), lm, source="model.ply against scan.ply")
