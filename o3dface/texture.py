@@ -5,8 +5,13 @@ Each texel (angle around the head's vertical axis, height) is the surface point 
 ray from the axis meets. Its colour blends the views that see it, weighted by how
 squarely each sees it (cosine between normal and viewing direction) and how far it lies
 from that view's silhouette; both weights fall smoothly to zero, so there is no seam
-where one view takes over from another. Texels no view sees are filled from their
-neighbours so that filtering never pulls in black.
+where one view takes over from another. The silhouette is the head's as the photo shows
+it as well as the mesh's: the photo's background (the colour of its border, and what
+joins the border in that colour) is cut away, so that where the mesh reaches past the
+photographed head (the top of the head, the ears, a model slightly too large) no texel
+takes the background. Texels no view sees are filled from the nearest seen skin (a
+push-pull fill from the texels whose colour is the skin's, so that eyes, brows and lips
+do not smear across the unseen parts), so that filtering never pulls in black.
 """
 from __future__ import annotations
 
@@ -31,13 +36,25 @@ class TextureParams:
     to the distance from the camera) the first hit may lie from the texel's point and
     still count as seeing it. min_cosine: views seeing a texel more obliquely give it
     nothing. min_weight: texels whose summed weight is below it fade into the colour of
-    their better-seen neighbours."""
+    their better-seen neighbours. background_tolerance: RGB levels (0-255, largest channel
+    difference) within which a photo's pixel matches its border's median colour; such
+    pixels joined to the border are background. skin_sigmas: the fill takes the
+    well-seen texels whose colour lies within this many robust standard deviations of
+    the median in every channel (skin), not eyes, brows or lips."""
     size: int = 1024
     cosine_power: float = 2.0
     feather_px: float = 12.0
     depth_tolerance: float = 2e-3
     min_cosine: float = 0.1
     min_weight: float = 0.25
+    background_tolerance: float = 24.0
+    skin_sigmas: float = 2.5
+
+    def check(self) -> None:
+        if not (self.size >= 8 and self.feather_px > 0 and 0 <= self.min_cosine < 1 and self.min_weight > 0
+                and self.background_tolerance >= 0 and self.skin_sigmas > 0):
+            raise InputError("TextureParams", "size >= 8, min_cosine in [0, 1), positive feather_px, "
+                                              "min_weight and skin_sigmas, non-negative background_tolerance")
 
 
 @dataclass(frozen=True)
@@ -57,6 +74,7 @@ def cylindrical_texture(mesh: o3d.geometry.TriangleMesh, cameras: Cameras, image
     into the mesh's frame; the map's seam lies at the back of the head.
     images: view name -> (h, w, 3) uint8 RGB, calibrated by `cameras`.
     """
+    params.check()
     start = time.perf_counter()
     views = [v for v in cameras.views if v in images]
     if not views:
@@ -74,7 +92,8 @@ def cylindrical_texture(mesh: o3d.geometry.TriangleMesh, cameras: Cameras, image
         weight += w
     covered = weight > 1e-6
     texture = np.where(covered[..., None], total / np.maximum(weight, 1e-12)[..., None], 0.0)
-    texture = _fill_uncovered(texture.astype(np.float32), np.clip(weight / params.min_weight, 0.0, 1.0))
+    confidence = np.clip(weight / params.min_weight, 0.0, 1.0)
+    texture = _fill_uncovered(texture.astype(np.float32), confidence, _skin(texture, confidence, params.skin_sigmas))
     out = o3d.geometry.TriangleMesh(mesh)
     out.triangle_uvs = o3d.utility.Vector2dVector(_triangle_uvs(local, np.asarray(mesh.triangles), y_range))
     upright = np.clip(np.rint(texture), 0, 255).astype(np.uint8)
@@ -122,7 +141,7 @@ def _view_contribution(scene, cameras: Cameras, name: str, image: np.ndarray, po
     first = scene.cast_rays(float_tensor(rays))["t_hit"].numpy().astype(float)
     seen = np.zeros(len(idx), bool)
     seen[candidate] = np.abs(first - distance[candidate]) <= params.depth_tolerance * distance[candidate]
-    edge = _silhouette_distance(scene, cameras, name, (w, h))
+    edge = _silhouette_distance(scene, cameras, name, (w, h), head_mask(image, params.background_tolerance))
     px = np.clip(np.rint(pixels), 0, [w - 1, h - 1]).astype(int)
     feather = np.clip(edge[px[:, 1], px[:, 0]] / params.feather_px, 0.0, 1.0)
     squareness = np.clip((cosine - params.min_cosine) / (1 - params.min_cosine), 0.0, 1.0) ** params.cosine_power
@@ -145,10 +164,26 @@ def _bilinear_at(image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
     return sampled.reshape(-1, image.shape[2])[:n].astype(float)
 
 
-def _silhouette_distance(scene, cameras: Cameras, name: str, size, step: int = 4) -> np.ndarray:
-    """Each pixel's distance (px) to the edge of the mesh's silhouette in view `name`:
-    rays cast through every `step`-th pixel, a distance transform, scaled back up (the
-    feather it serves is many pixels wide, so a coarse silhouette is enough)."""
+def head_mask(image: np.ndarray, tolerance: float) -> np.ndarray:
+    """(h, w) bool: the pixels of `image` (h, w, 3) uint8 that are not background. The
+    background is the border's median colour: the pixels within `tolerance` of it (largest
+    channel difference, RGB levels) that join the image border through such pixels, so a
+    highlight on the face in the background's colour stays head. A border of no single
+    colour leaves little or nothing out."""
+    frame = np.concatenate([image[0], image[-1], image[:, 0], image[:, -1]]).astype(np.int16)
+    background = np.median(frame, axis=0)
+    alike = (np.abs(image.astype(np.int16) - background).max(axis=2) <= tolerance).astype(np.uint8)
+    _, labels = cv2.connectedComponents(alike, connectivity=4)
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    return ~(np.isin(labels, border[border > 0]))
+
+
+def _silhouette_distance(scene, cameras: Cameras, name: str, size, head: np.ndarray, step: int = 4) -> np.ndarray:
+    """Each pixel's distance (px) to the edge of the silhouette in view `name`, where the
+    silhouette is the mesh's and the photo's `head` mask's (h, w) bool together. The mesh's
+    is cast through every `step`-th pixel only (the feather it serves is many pixels wide)
+    and scaled up; the distance transform runs at full resolution, so that no pixel outside
+    the photo's head gets a distance above zero."""
     w, h = size
     view = cameras.views[name]
     u, v = np.meshgrid(np.arange(0, w, step, dtype=float), np.arange(0, h, step, dtype=float))
@@ -156,27 +191,46 @@ def _silhouette_distance(scene, cameras: Cameras, name: str, size, step: int = 4
     directions = np.einsum("ji,jk,nk->ni", view.R, np.linalg.inv(cameras.K), pixels)
     origins = np.repeat(view.centre[None], len(directions), 0)
     mask = np.isfinite(scene.cast_rays(float_tensor(np.hstack([origins, directions])))["t_hit"].numpy())
-    coarse = cv2.distanceTransform(mask.reshape(u.shape).astype(np.uint8), cv2.DIST_L2, 5) * step
-    return cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR)
+    mesh = cv2.resize(mask.reshape(u.shape).astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
+    return cv2.distanceTransform(mesh & head.astype(np.uint8), cv2.DIST_L2, 5)
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:
     return x * x * (3 - 2 * x)
 
 
-def _fill_uncovered(texture: np.ndarray, confidence: np.ndarray) -> np.ndarray:
-    """Blend each texel with a push-pull fill from its neighbours by (1 - confidence):
-    unseen texels take their neighbours' colour, barely seen ones fade into it."""
-    levels = [(texture * confidence[..., None], confidence.astype(np.float32))]
-    while min(levels[-1][1].shape) > 4:
-        colour, weight = (cv2.resize(a, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA) for a in levels[-1])
-        levels.append((colour, weight))
-    result = levels[-1][0] / np.maximum(levels[-1][1], 1e-6)[..., None]
-    for colour, weight in reversed(levels[:-1]):
-        up = cv2.resize(result, (weight.shape[1], weight.shape[0]), interpolation=cv2.INTER_LINEAR)
-        c = np.clip(weight, 0.0, 1.0)[..., None]
-        result = colour / np.maximum(weight, 1e-6)[..., None] * c + up * (1 - c)
-    return result.astype(np.float32)
+def _skin(texture: np.ndarray, confidence: np.ndarray, sigmas: float) -> np.ndarray:
+    """(size, size) bool: fully seen texels whose colour lies within `sigmas` robust
+    standard deviations (1.4826 x the median absolute deviation) of the fully seen
+    texels' median, in every channel."""
+    seen = confidence >= 1.0
+    if not seen.any():
+        return seen
+    colours = texture[seen]
+    median = np.median(colours, axis=0)
+    sigma = np.maximum(1.4826 * np.median(np.abs(colours - median), axis=0), 1.0)
+    skin = np.zeros_like(seen)
+    skin[seen] = (np.abs(colours - median) <= sigmas * sigma).all(axis=1)
+    return skin
+
+
+def _fill_uncovered(texture: np.ndarray, confidence: np.ndarray, source: np.ndarray) -> np.ndarray:
+    """Blend each texel with a push-pull fill by (1 - confidence): unseen texels take the
+    colour of the nearest `source` texels (bool, the skin), barely seen ones fade into it.
+    With no source at all, every seen texel is one."""
+    weight = (source if source.any() else confidence > 0).astype(np.float32) * confidence
+    levels = [(texture * weight[..., None], weight)]
+    while max(levels[-1][1].shape) > 1:  # down to one texel: no region is left without a source
+        h, w = levels[-1][1].shape
+        half = (max(1, w // 2), max(1, h // 2))
+        levels.append(tuple(cv2.resize(a, half, interpolation=cv2.INTER_AREA) for a in levels[-1]))
+    fill = levels[-1][0] / np.maximum(levels[-1][1], 1e-6)[..., None]
+    for colour, w in reversed(levels[:-1]):
+        up = cv2.resize(fill, (w.shape[1], w.shape[0]), interpolation=cv2.INTER_LINEAR)
+        c = np.clip(w, 0.0, 1.0)[..., None]
+        fill = colour / np.maximum(w, 1e-6)[..., None] * c + up * (1 - c)
+    c = confidence[..., None]
+    return (texture * c + fill * (1 - c)).astype(np.float32)
 
 
 def _triangle_uvs(local: np.ndarray, triangles: np.ndarray, y_range) -> np.ndarray:

@@ -98,3 +98,27 @@ def test_no_calibrated_image_is_an_input_error():
     mesh = o3d.geometry.TriangleMesh.create_sphere(10.0, 10)
     with pytest.raises(InputError, match="no image has a calibrated camera"):
         cylindrical_texture(mesh, orbit([0.0]), {}, Similarity.identity())
+
+
+def test_no_texel_takes_the_photos_background_colour():
+    """The sample photographed in front of magenta, textured onto its scan grown by 4 %
+    (a model that reaches past the photographed head, as a reconstruction may, at the
+    top of the head and the ears) with the ground-truth cameras: no texel is magenta
+    (blue above green: never so in skin), nor any vertex colour."""
+    from o3dface.filters.quality import make_mesh
+    from o3dface.render import RenderParams, raycast
+    from o3dface.synth import SynthParams, dataset_cameras, load_subject
+    from o3dface.texture import head_mask
+    subject = load_subject("sample")
+    cameras = dataset_cameras(subject.landmarks, subject.scan, SynthParams(views=5, yaw_deg=40, size=(384, 384)))
+    magenta = RenderParams((384, 384), background=(1.0, 0.0, 1.0))
+    renders = {n: raycast(subject.mesh, cameras.K, v.R, v.t, magenta) for n, v in cameras.views.items()}
+    photos = {n: np.clip(np.rint(r.color * 255), 0, 255).astype(np.uint8) for n, r in renders.items()}
+    assert all(np.array_equal(head_mask(photos[n], 24.0), r.mask) for n, r in renders.items())
+    V = np.asarray(subject.scan.vertices)
+    grown = make_mesh(V.mean(0) + 1.04 * (V - V.mean(0)), np.asarray(subject.scan.triangles))
+    out, _ = cylindrical_texture(grown, cameras, photos, Similarity.identity(), TextureParams(size=256))
+    texture = np.asarray(out.textures[0]).astype(int)
+    assert not np.any(texture[..., 2] - texture[..., 1] > 20)
+    colours = (np.asarray(out.vertex_colors) * 255).astype(int)
+    assert not np.any(colours[:, 2] - colours[:, 1] > 20)
