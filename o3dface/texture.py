@@ -183,7 +183,8 @@ def _silhouette_distance(scene, cameras: Cameras, name: str, size, head: np.ndar
     silhouette is the mesh's and the photo's `head` mask's (h, w) bool together. The mesh's
     is cast through every `step`-th pixel only (the feather it serves is many pixels wide)
     and scaled up; the distance transform runs at full resolution, so that no pixel outside
-    the photo's head gets a distance above zero."""
+    the photo's head gets a distance above zero. Where the photo's mask leaves out half the
+    mesh's silhouette or more, its border was no background and the mesh's alone is used."""
     w, h = size
     view = cameras.views[name]
     u, v = np.meshgrid(np.arange(0, w, step, dtype=float), np.arange(0, h, step, dtype=float))
@@ -192,7 +193,10 @@ def _silhouette_distance(scene, cameras: Cameras, name: str, size, head: np.ndar
     origins = np.repeat(view.centre[None], len(directions), 0)
     mask = np.isfinite(scene.cast_rays(float_tensor(np.hstack([origins, directions])))["t_hit"].numpy())
     mesh = cv2.resize(mask.reshape(u.shape).astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
-    return cv2.distanceTransform(mesh & head.astype(np.uint8), cv2.DIST_L2, 5)
+    both = mesh & head.astype(np.uint8)
+    if both.sum() < 0.5 * mesh.sum():  # the "background" covers the head: a photo cropped to the face
+        both = mesh
+    return cv2.distanceTransform(both, cv2.DIST_L2, 5)
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:

@@ -122,3 +122,16 @@ def test_no_texel_takes_the_photos_background_colour():
     assert not np.any(texture[..., 2] - texture[..., 1] > 20)
     colours = (np.asarray(out.vertex_colors) * 255).astype(int)
     assert not np.any(colours[:, 2] - colours[:, 1] > 20)
+
+
+def test_a_photo_cropped_to_the_face_keeps_its_pixels():
+    """Photos filled by a surface of one colour: their border is that colour, so all of
+    each photo would pass for background; the mesh's silhouette alone is used and the
+    texture takes the colour."""
+    mesh = o3d.geometry.TriangleMesh.create_sphere(10.0, 60)
+    cameras = orbit(np.linspace(-60, 60, 5), distance=20.0)  # the sphere fills every photo
+    skin = np.array([180, 120, 90], np.uint8)
+    photos = {name: np.broadcast_to(skin, (SIZE, SIZE, 3)).copy() for name in cameras.views}
+    out, report = cylindrical_texture(mesh, cameras, photos, Similarity.identity(), TextureParams(size=128))
+    assert report.texels_covered > 0.1 * 128 * 128
+    np.testing.assert_allclose(np.asarray(out.textures[0]).reshape(-1, 3), np.tile(skin, (128 * 128, 1)), atol=1)
