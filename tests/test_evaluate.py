@@ -193,3 +193,19 @@ def test_labels_that_fit_no_similarity_are_refused_naming_the_files():
     scrambled = dict(zip(lm, np.roll(np.array(list(lm.values())), 3, axis=0)))
     with pytest.raises(InputError, match=r"model\.ply against scan\.ply: the model's labels miss"):
         evaluate(sphere(R_SCAN, 20), scrambled, sphere(R_SCAN, 20), lm, source="model.ply against scan.ply")
+
+
+def test_the_command_refuses_labels_that_fit_no_similarity_in_one_line(tmp_path, capsys):
+    from o3dface.cli import main
+    from o3dface.io import Landmarks, write_landmarks, write_mesh
+    lm = landmarks(R_SCAN)
+    write_mesh(tmp_path / "model.ply", sphere(R_SCAN, 20))
+    write_mesh(tmp_path / "scan.ply", sphere(R_SCAN, 20))
+    write_landmarks(tmp_path / "landmarks.json", Landmarks(dict(zip(lm, np.roll(np.array(list(lm.values())), 3, 0)))))
+    write_landmarks(tmp_path / "scan_landmarks.json", Landmarks(lm))
+    code = main(["evaluate", str(tmp_path / "model.ply"), "--scan", str(tmp_path / "scan.ply"),
+                 "--landmarks", str(tmp_path / "scan_landmarks.json"), "--out", str(tmp_path / "eval")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "\n" not in err
+    assert err.startswith(f"o3dface: error: {tmp_path / 'model.ply'} against {tmp_path / 'scan.ply'}: ")
+    assert not (tmp_path / "eval").exists()
