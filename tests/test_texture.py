@@ -31,7 +31,7 @@ def orbit(yaws_deg, distance=60.0) -> Cameras:
     return Cameras((SIZE, SIZE), K, views)
 
 
-def photograph(mesh, cameras: Cameras) -> dict[str, np.ndarray]:
+def photograph(mesh, cameras: Cameras, colour=colour_of) -> dict[str, np.ndarray]:
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
     u, v = np.meshgrid(np.arange(SIZE, dtype=float), np.arange(SIZE, dtype=float))
@@ -43,7 +43,7 @@ def photograph(mesh, cameras: Cameras) -> dict[str, np.ndarray]:
         rays = np.hstack([np.repeat(view.centre[None], len(d), 0), d]).astype(np.float32)
         t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
         X = view.centre + np.where(np.isfinite(t), t, 0)[:, None] * d
-        img = np.where(np.isfinite(t)[:, None], colour_of(X), 0.0)
+        img = np.where(np.isfinite(t)[:, None], colour(X), 0.0)
         images[name] = np.clip(np.rint(img), 0, 255).astype(np.uint8).reshape(SIZE, SIZE, 3)
     return images
 
@@ -135,3 +135,19 @@ def test_a_photo_cropped_to_the_face_keeps_its_pixels():
     out, report = cylindrical_texture(mesh, cameras, photos, Similarity.identity(), TextureParams(size=128))
     assert report.texels_covered > 0.1 * 128 * 128
     np.testing.assert_allclose(np.asarray(out.textures[0]).reshape(-1, 3), np.tile(skin, (128 * 128, 1)), atol=1)
+
+
+def test_unseen_parts_are_filled_with_skin_not_with_a_feature_beside_them():
+    """A skin-coloured sphere with a dark band (hair, a brow) at the edge of what the views
+    see: the unseen back takes the skin's colour; the band does not smear into it (it
+    did, by 80-134 levels, when every seen texel fed the fill)."""
+    skin, dark = np.array([180.0, 120.0, 90.0]), np.array([40.0, 30.0, 30.0])
+    band = lambda X: np.where((np.abs(np.degrees(np.arctan2(X[:, 0], X[:, 2])) - 90) < 8)[:, None], dark, skin)
+    mesh = o3d.geometry.TriangleMesh.create_sphere(10.0, 60)
+    cameras = orbit(np.linspace(-30, 30, 3))
+    out, _ = cylindrical_texture(mesh, cameras, photograph(mesh, cameras, band), Similarity.identity(),
+                                 TextureParams(size=128))
+    texture = np.asarray(out.textures[0]).astype(float)
+    azimuth = np.degrees(2 * np.pi * (np.arange(128) + 0.5) / 128 - np.pi)
+    back = np.abs(azimuth) > 100                       # past the band: no view sees it
+    assert np.abs(texture[32:96, back] - skin).max() < 12
