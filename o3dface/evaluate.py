@@ -11,11 +11,12 @@ the scan minus the chin's y, or `head_height` of a face mask) is 2, as in Table 
 
 The alignment is checked, not trusted: the labels' RMS residual (normalised) after the
 similarity and after the ICP are measured and kept. An ICP that moves the labels away
-from the scan's by more than it may (a face mask wound inwards, or cut so that the ICP
-slides off it, turned a head 65-80° away from the similarity's alignment) is dropped for
-the similarity; a similarity whose labels miss the scan's by more than a head can be off
-is refused. Face regions wound away from the viewer (-z, as some tools write face masks)
-are turned towards it, since Table 1 and the face region read the facets' facing.
+from the scan's by more than it may (measured: on a face mask wound inwards, the ICP
+turned the model 33-82° away from the similarity and left Table 1 without points) is
+dropped for the similarity; a similarity whose labels miss the scan's by more than any
+head shape explains is refused. Face regions wound away from the viewer (-z, as some
+tools write face masks) are rewound, since Table 1 and the face region read the facets'
+facing.
 """
 from __future__ import annotations
 
