@@ -25,8 +25,8 @@ from .capture.conditions import PLAIN, CaptureConditions
 from .capture.person import expression_weights, head_motion
 from .capture.sensor import draw_settings, photograph
 from .errors import InputError, OutputError
-from .io import (Cameras, Features, Landmarks, View, jsonable, read_landmarks, read_mesh, write_cameras,
-                 write_features, write_image, write_json, write_landmarks, write_mesh)
+from .io import (Cameras, Features, Landmarks, View, check_output_folder, jsonable, read_landmarks, read_mesh,
+                 write_cameras, write_features, write_image, write_json, write_landmarks, write_mesh)
 from .labels import LABELS
 from .raycasting import first_hits, mesh_scene
 from .render import RenderParams, intrinsics, orbit_pose, raycast
@@ -305,8 +305,7 @@ def visible_clicks(landmarks: Landmarks, cameras: Cameras, view: str, scene: o3d
 def prepare_output_folder(out: Path, names: list[str]) -> None:
     """Refuse a path that is a file, or a non-empty folder that is not a previous synth
     output; in a previous output, remove the view images this run will not rewrite."""
-    if out.exists() and not out.is_dir():
-        raise OutputError(f"{out}: exists and is not a folder")
+    check_output_folder(out)
     if not out.exists():
         return
     entries = {p.name for p in out.iterdir()}
