@@ -41,7 +41,10 @@ class CalibrationParams:
     first); the others are triangulated with its cameras afterwards. The bundle
     adjustments' cost grows with the tracks, their accuracy slowly: measured on ict:2,
     focal error +0.51 % with 1,500 of its 5,100 tracks, +0.12 % with all of them, in 2.5x
-    the time."""
+    the time. refine_all: then one more bundle adjustment over every track, started from
+    that solution: the tilt of the cameras against their arc is a weak direction that the
+    first tracks alone leave loose as the views grow (the sample at 17 views: 0.46° off
+    with 1,500 of 6,100 tracks, 0.08° after the adjustment over all)."""
     projective: ProjectiveParams = ProjectiveParams()
     selfcalib: SelfCalibParams = SelfCalibParams()
     bundle: BundleParams = BundleParams()
@@ -52,6 +55,7 @@ class CalibrationParams:
     max_focal_move: float = 0.15
     outlier_rounds: int = 2
     max_tracks: int = 1500
+    refine_all: bool = True
     outlier_sigmas: float = 4.0
     min_outlier_px: float = 0.5
 
@@ -138,9 +142,16 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
                                reference, frame.scale, params.bundle)
     timings["bundle"], clock = time.perf_counter() - clock, time.perf_counter()
     _check_result(result, frame, params, metric.K[0, 0] * frame.scale)
-    points, all_inliers, errors = _all_points(result, every, core, on_core, inliers,
-                                              _outlier_threshold(result.errors, params) / frame.scale)
-    timings["triangulation"] = time.perf_counter() - clock
+    threshold = _outlier_threshold(result.errors, params) / frame.scale
+    points, all_inliers, errors = _all_points(result, every, core, on_core, inliers, threshold)
+    timings["triangulation"], clock = time.perf_counter() - clock, time.perf_counter()
+    if params.refine_all and not core.all():
+        result = bundle_adjust(result.K, result.R, result.t, points, every.select(all_inliers),
+                               reference, frame.scale, params.bundle)
+        _check_result(result, frame, params, metric.K[0, 0] * frame.scale)
+        points, all_inliers, errors = _all_points(result, every, np.ones(every.n_tracks, bool),
+                                                  np.ones(len(every.view), bool), all_inliers, threshold)
+        timings["bundle_all"] = time.perf_counter() - clock
     report = CalibrationReport(
         observations.n_views, observations.n_tracks, int(np.isfinite(points[:, 0]).sum()),
         len(every.view), int(all_inliers.sum()), projective.reference_pair, projective.rmse * frame.scale,
