@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="o3dface", description="Textured 3D heads from a few uncalibrated photographs.")
     commands = parser.add_subparsers(title="commands", required=True, metavar="COMMAND", parser_class=_Parser)
-    for add in (add_demo, add_reconstruct, add_calibrate, add_evaluate, add_synth, add_render):
+    for add in (add_demo, add_reconstruct, add_calibrate, add_evaluate, add_synth, add_render, add_landmarks):
         add(commands)
     return parser
 
@@ -94,7 +94,8 @@ def add_reconstruct(commands) -> None:
                                         "reconstruct S1 and S2, deform the generic head and texture it; write "
                                         "head.obj/.ply/.glb, cameras.json, points, report.json and snapshots.")
     p.add_argument("dir", type=Path, help="folder of photographs (or holding images/)")
-    p.add_argument("--features", type=Path, help="features.json with the clicks (default: DIR/features.json)")
+    p.add_argument("--features", type=Path, help="features.json with the clicks (default: DIR/features.json; "
+                                                 "without one the landmarks are detected, a partial one is completed)")
     p.add_argument("--generic", default="dense", help="generic head: coarse, dense or a mesh path (default: dense)")
     p.add_argument("--out", required=True, type=Path, help="output folder (not inside DIR)")
     p.add_argument("--resume", action="store_true", help="reuse the stages a previous run into --out finished")
@@ -102,20 +103,54 @@ def add_reconstruct(commands) -> None:
 
 
 def run_reconstruct(args) -> int:
-    written = _reconstruct(args.dir, args.features or args.dir / "features.json", args.generic, args.out, args.resume)
+    features = args.features or args.dir / "features.json"
+    if args.features is None and not features.is_file():
+        features = None
+    written = _reconstruct(args.dir, features, args.generic, args.out, args.resume)
     for path in written.values():
         print(f"wrote {path}")
     return 0
 
 
-def _reconstruct(folder: Path, features: Path, generic: str, out: Path, resume: bool) -> dict:
-    from .io import refuse_overwrite
-    from .pipeline import reconstruct, write_outputs
-    protect = (folder, features)
+def _reconstruct(folder: Path, features: Path | None, generic: str, out: Path, resume: bool) -> dict:
+    """Reconstruct from `folder`'s photos and `features` (None: the landmarks are detected;
+    a file lacking labels is completed with detected ones, and says so)."""
+    from .io import read_features, refuse_overwrite
+    from .pipeline import load_images, reconstruct, write_outputs
+    protect = (folder,) if features is None else (folder, features)
     refuse_overwrite(out, protect)
     images = folder / "images" if (folder / "images").is_dir() else folder
-    result = reconstruct(images, features, generic, cache_dir=out / ".stages", resume=resume, progress=say)
+    photos = load_images(images)
+    if features is None:
+        say(f"[landmarks] no features.json in {folder}: finding the nine landmarks in the photographs")
+        features, _ = _find_landmarks(photos)
+    else:
+        clicks = read_features(features, image_size=next(iter(photos.values())).shape[1::-1], views=list(photos))
+        features = _complete(clicks, photos, features)
+    result = reconstruct(photos, features, generic, cache_dir=out / ".stages", resume=resume, progress=say)
     return write_outputs(result, out, protect)
+
+
+def _complete(clicks, photos: dict, path: Path):
+    """Clicks lacking some of the nine labels, completed label by label with detections."""
+    from .labels import LABELS
+    from .landmarks import complete_features
+    if all(label in clicks.points for label in LABELS):
+        return clicks
+    completed, taken = complete_features(clicks, _find_landmarks(photos)[0])
+    if taken:
+        say(f"[landmarks] {path} lacks {', '.join(taken)}: detected in the photographs; the other labels "
+            "are the file's")
+    return completed
+
+
+def _find_landmarks(photos: dict):
+    from .landmarks import find_landmarks
+    features, report = find_landmarks(photos)
+    say(f"[landmarks] {features.source['detector']} {features.source['version']}: a face in "
+        f"{len(report.found)}/{len(photos)} views, {len(features.points)} labels, "
+        f"{sum(map(len, features.points.values()))} points ({sum(report.seconds.values()):.1f} s)")
+    return features, report
 
 
 # ---------------------------------------------------------------- calibrate
@@ -270,6 +305,33 @@ def run_render(args) -> int:
     protect = tuple(p for p in (args.mesh, args.texture) if p is not None)
     for path in snapshots(mesh, args.out, params, protect=protect):
         print(path)
+    return 0
+
+
+# ---------------------------------------------------------------- landmarks
+def add_landmarks(commands) -> None:
+    p = commands.add_parser("landmarks", help="find the nine S1 landmarks in the photographs (no clicks)",
+                            description="Detect the face in every photograph of DIR (or DIR/images) with "
+                                        "MediaPipe's face mesh, take the nine labels in the views that see them, "
+                                        "refine them by NCC across views, check them, and write features.json "
+                                        "with its \"source\".")
+    p.add_argument("dir", type=Path, help="folder of photographs (or holding images/)")
+    p.add_argument("--out", required=True, type=Path, help="features.json to write (not inside DIR)")
+    p.set_defaults(run=run_landmarks)
+
+
+def run_landmarks(args) -> int:
+    from .io import refuse_overwrite, write_features
+    from .landmarks import check_s1
+    from .pipeline import load_images
+    refuse_overwrite(args.out, (args.dir,))
+    photos = load_images(args.dir / "images" if (args.dir / "images").is_dir() else args.dir)
+    features, report = _find_landmarks(photos)
+    check_s1(features, args.dir)
+    write_features(args.out, features, (args.dir,))
+    if report.missed:
+        print(f"no face found in {', '.join(report.missed)}")
+    print(f"wrote {args.out}")
     return 0
 
 

@@ -202,7 +202,7 @@ def refine_clicks_report(images: dict, features: Features, *,
             low += [(label, f"{order[i]}->{order[i + 1]}") for i in bad]
         points[label] = dict(zip(order, refined))
         moved.append(np.linalg.norm(refined - clicks, axis=1))
-    return Features(features.size, points), ClickReport(np.concatenate(moved), low)
+    return Features(features.size, points, features.source), ClickReport(np.concatenate(moved), low)
 
 
 def follow_points_report(images: dict, s1: Features, *,

@@ -29,9 +29,12 @@ from .labels import LABELS
 # ---------------------------------------------------------------- data types
 @dataclass(frozen=True)
 class Features:
-    """User clicks (S1): `points[label][view] = (x, y)` in pixels, image `size = (w, h)`."""
+    """S1: `points[label][view] = (x, y)` in pixels, image `size = (w, h)`. `source` is
+    None for clicks, or {"detector": name, "version": v} for detections (with "labels":
+    [...] when only those labels were detected and the others clicked)."""
     size: tuple[int, int]
     points: dict[str, dict[str, np.ndarray]]
+    source: dict | None = None
 
     def views(self) -> list[str]:
         return sorted({v for per_view in self.points.values() for v in per_view})
@@ -282,13 +285,28 @@ def read_features(path: str | Path, *, image_size: tuple[int, int] | None = None
                 raise SchemaError(path, f"{where}: ({p[0]:g}, {p[1]:g}) lies outside the "
                                         f"{size[0]}x{size[1]} image")
             points[label][view] = p
-    return Features(size, points)
+    return Features(size, points, _feature_source(path, doc.get("source"), points))
+
+
+def _feature_source(path, source, points) -> dict | None:
+    """features.json's optional "source": who found the points (absent: clicks)."""
+    if source is None:
+        return None
+    if not (isinstance(source, dict) and isinstance(source.get("detector"), str)
+            and isinstance(source.get("version"), str)):
+        raise SchemaError(path, f"source: expected {{\"detector\": NAME, \"version\": V}}, got {source!r}")
+    labels = source.get("labels")
+    if labels is not None and not (isinstance(labels, list) and set(labels) <= set(points)):
+        raise SchemaError(path, f"source.labels: expected a list of the file's labels, got {labels!r}")
+    return dict(source)
 
 
 def write_features(path: str | Path, features: Features, protect=()) -> Path:
     doc = {"image_size": list(features.size),
            "features": {label: {v: [float(x) for x in p] for v, p in sorted(per_view.items())}
                         for label, per_view in features.points.items()}}
+    if features.source is not None:
+        doc["source"] = features.source
     return write_json(path, doc, protect)
 
 

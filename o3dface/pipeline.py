@@ -27,6 +27,7 @@ from .features import MatchParams, TrackParams, build_tracks
 from .filters.quality import make_mesh
 from .head import load_generic
 from .labels import BAND_BOUNDARIES
+from .landmarks.sanity import check_s1
 from .io import Cameras, Features, View, read_features, read_images
 from .texture import TextureParams, cylindrical_texture
 from .transforms import Similarity
@@ -79,6 +80,7 @@ def reconstruct(images, features, generic: str | None = None, *,
     clicks = features if isinstance(features, Features) else read_features(
         features, image_size=_size(photos), views=list(photos))
     _check_labels(clicks, features)
+    check_s1(clicks, features if not isinstance(features, Features) else "features")
     generic_head = load_generic(params.generic)
     run = _StageRunner(cache_dir, resume, say, _fingerprint(photos, clicks))
     tracks = run("features", (params.features,), lambda: build_tracks(photos, clicks, params.features),
@@ -95,7 +97,7 @@ def reconstruct(images, features, generic: str | None = None, *,
     textured, texture_report = run("texture", (params.texture,),
                                    lambda: _texture(mesh, cameras, photos, deform_report.head_frame, params.texture),
                                    lambda t: f"{t[1].views_used} views, {t[1].texels_covered} texels seen")
-    report = {"stages": run.timings, "features": tracks.report, "calibration": calibration.report,
+    report = {"stages": run.timings, "s1_source": clicks.source or "clicks", "features": tracks.report, "calibration": calibration.report,
               "calibration_rmse_px": calibration.rmse, "s1_points": len(s1), "s2_points": len(s2),
               "deformation": deform_report.summary(), "texture": texture_report}
     landmarks = {k: vertices[i] for k, i in deform_report.labels.items()}

@@ -1,0 +1,10 @@
+"""The nine S1 labels found in the photographs, with no clicks: a face-landmark
+detector (`detect`), each label defined as one of its points, refined by NCC across
+views (`refine`), and the sanity check every S1 set, clicked or detected, passes
+before calibration (`sanity`)."""
+from .detect import DETECTOR, Detection, detect_faces
+from .refine import LandmarkParams, LandmarkReport, complete_features, find_landmarks
+from .sanity import SanityParams, check_s1
+
+__all__ = ["DETECTOR", "Detection", "detect_faces", "LandmarkParams", "LandmarkReport", "complete_features",
+           "find_landmarks", "SanityParams", "check_s1"]

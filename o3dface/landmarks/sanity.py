@@ -1,0 +1,96 @@
+"""The sanity check every S1 set passes before calibration, clicked or detected: in each
+view, the subject's right side on the right of its left side, top-to-bottom order, and
+plausible proportions. A set with labels swapped (left and right outer eye corners
+exchanged in every view, say) otherwise calibrates and deforms into a garbage head with
+exit code 0; refusing it names the view and the labels.
+
+Frame of a view: "down" runs from the mean of its eye points (and nose bridge) to the
+mean of its mouth points (and chin); "across" is down turned by -90° in the image (x
+right, y down: down (0, 1) gives across (1, 0)), so for an upright face across points from
+the subject's right to its left (the subject faces the camera, so its right is on the image's left). Turning the head (yaw), tilting it or the camera leaves both orders intact.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+from ..io import Features
+from ..labels import LABELS, MIRROR_PAIRS
+
+_UPPER = ("right_eye_outer", "right_eye_inner", "left_eye_inner", "left_eye_outer", "nose_bridge")
+_LOWER = ("mouth_right", "mouth_left", "chin")
+# top to bottom along "down": each label is above the next ones that are present
+_TOP_TO_BOTTOM = (("nose_bridge", "nose_tip"), ("nose_tip", "mouth_right"), ("nose_tip", "mouth_left"),
+                  ("mouth_right", "chin"), ("mouth_left", "chin"))
+# subject's right to left along "across", among the eye corners
+_RIGHT_TO_LEFT = ("right_eye_outer", "right_eye_inner", "left_eye_inner", "left_eye_outer")
+
+
+@dataclass(frozen=True)
+class SanityParams:
+    """Proportions a face keeps in views up to ±60° of yaw and 20° of pitch: the outer
+    eye corners' distance over the eye-to-mouth distance within [min_ratio, max_ratio]
+    (measured 0.5-1.6 on the sample and ICT identities from 0° to ±60°); orders must hold
+    by `tolerance` x the eye-to-mouth distance (detections near a profile touch)."""
+    min_ratio: float = 0.25
+    max_ratio: float = 3.0
+    tolerance: float = 0.05
+
+    def check(self) -> None:
+        if not 0 < self.min_ratio < self.max_ratio or self.tolerance < 0:
+            raise InputError("SanityParams", "need 0 < min_ratio < max_ratio and tolerance >= 0")
+
+
+def check_s1(features: Features, source="features", params: SanityParams = SanityParams()) -> None:
+    """Raise InputError naming `source`, the view and the labels when a view's S1 points
+    break left/right order, top-to-bottom order or proportions (see the module)."""
+    params.check()
+    views = features.views()
+    xy = np.full((len(views), len(LABELS), 2), np.nan)
+    for label, per_view in features.points.items():
+        for view, p in per_view.items():
+            xy[views.index(view), LABELS.index(label)] = p
+    down, across, height = _frames(xy)
+    along_down = np.einsum("vlc,vc->vl", xy, down)
+    along_across = np.einsum("vlc,vc->vl", xy, across)
+    slack = params.tolerance * height
+    for first, second in [*MIRROR_PAIRS, *zip(_RIGHT_TO_LEFT, _RIGHT_TO_LEFT[1:])]:
+        _order(along_across, slack, first, second, views, source, "on the subject's right of")
+    for first, second in _TOP_TO_BOTTOM:
+        _order(along_down, slack, first, second, views, source, "above")
+    i, j = LABELS.index("right_eye_outer"), LABELS.index("left_eye_outer")
+    ratio = np.linalg.norm(xy[:, j] - xy[:, i], axis=1) / height
+    bad = np.nonzero((ratio < params.min_ratio) | (ratio > params.max_ratio))[0]
+    if len(bad):
+        v = bad[0]
+        raise InputError(source, f"{views[v]}: the outer eye corners are {ratio[v]:.2f} x the eye-to-mouth "
+                                 f"distance apart (a face: {params.min_ratio:g}-{params.max_ratio:g}); "
+                                 "right_eye_outer, left_eye_outer or the mouth corners are mislabelled")
+
+
+def _frames(xy: np.ndarray):
+    """Per view: unit down (v, 2), unit across (v, 2), eye-to-mouth distance (v,) from
+    the upper and lower label groups (NaN where a view lacks one)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a view with no upper or lower label: NaN
+        upper = np.nanmean(xy[:, [LABELS.index(l) for l in _UPPER]], axis=1)
+        lower = np.nanmean(xy[:, [LABELS.index(l) for l in _LOWER]], axis=1)
+    vector = lower - upper
+    height = np.linalg.norm(vector, axis=1)
+    down = vector / np.where(height > 0, height, np.nan)[:, None]
+    return down, np.stack([down[:, 1], -down[:, 0]], axis=1), height
+
+
+def _order(coordinate, slack, first: str, second: str, views, source, relation: str) -> None:
+    """Raise unless `first` comes before `second` along the coordinate in every view
+    holding both (views without them, or without a frame, are skipped)."""
+    a, b = coordinate[:, LABELS.index(first)], coordinate[:, LABELS.index(second)]
+    with np.errstate(invalid="ignore"):
+        bad = np.nonzero(a > b + slack)[0]
+    if len(bad):
+        listed = ", ".join(views[v] for v in bad[:3]) + (f" and {len(bad) - 3} more" if len(bad) > 3 else "")
+        raise InputError(source, f"{first} is not {relation} {second} in {listed}: "
+                                 f"the labels {first} and {second} look swapped")
