@@ -22,7 +22,8 @@ system-deps:
 $(VENV)/.installed: pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test,bench]'
+	$(PY) -m pip install -q -e '.[test,bench,landmarks]'
+	$(PY) -m pip install -q --no-deps mediapipe==0.10.14
 	@touch $@
 
 demo: setup

@@ -1,0 +1,137 @@
+"""Landmarks without clicks (`o3dface.landmarks`): the detector's nine labels against the
+exact landmark projections of a synthetic dataset, the sanity check on every normal
+dataset and on swapped labels, features.json's source, and the cv2 in use."""
+import importlib.metadata as metadata
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from o3dface.cli import main
+from o3dface.errors import InputError, SchemaError
+from o3dface.io import Features, read_features, read_image, write_features
+from o3dface.labels import LABELS
+from o3dface.landmarks import check_s1, complete_features
+from o3dface.raycasting import mesh_scene
+from o3dface.synth import SynthParams, dataset_cameras, load_subject, make_dataset, visible_clicks
+
+
+def _projected(subject, params: SynthParams) -> Features:
+    """The exact landmark projections a dataset of `params` would hold (no rendering)."""
+    cameras = dataset_cameras(subject.landmarks, subject.scan, params)
+    scene = mesh_scene(subject.mesh)
+    points: dict = {label: {} for label in LABELS}
+    for view in cameras.views:
+        for label, xy in visible_clicks(subject.landmarks, cameras, view, scene).items():
+            points[label][view] = xy
+    return Features(params.size, {label: pv for label, pv in points.items() if len(pv) >= 2})
+
+
+@pytest.fixture(scope="module")
+def subjects():
+    """The subjects; an ICT head's range-scanned surface (slow to compute) is only used
+    here to frame the camera, and the whole head frames it as well."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr("o3dface.synth.range_scan_surface", lambda surface: surface)
+        return {name: load_subject(name) for name in ("sample", "ict:1", "ict:2", "ict:3")}
+
+
+def _swap(features: Features, a: str, b: str) -> Features:
+    return Features(features.size, {**features.points, a: features.points[b], b: features.points[a]})
+
+
+# ---------------------------------------------------------------- the installation
+def test_cv2_is_opencv_python_headless_and_no_other_opencv_is_installed():
+    import cv2
+    files = metadata.distribution("opencv-python-headless").files
+    owned = {str(Path(f.locate()).resolve()) for f in files if f.name == "__init__.py" and f.parent.name == "cv2"}
+    assert str(Path(cv2.__file__).resolve()) in owned
+    for other in ("opencv-contrib-python", "opencv-python", "opencv-contrib-python-headless"):
+        with pytest.raises(metadata.PackageNotFoundError):
+            metadata.distribution(other)
+
+
+# ---------------------------------------------------------------- features.json's source
+def test_features_source_round_trips_and_clicks_have_none(tmp_path):
+    points = {"nose_tip": {"a.png": np.array([1.0, 2.0]), "b.png": np.array([3.0, 4.0])}}
+    source = {"detector": "mediapipe.face_mesh", "version": "0.10.14"}
+    write_features(tmp_path / "detected.json", Features((10, 10), points, source))
+    write_features(tmp_path / "clicked.json", Features((10, 10), points))
+    assert read_features(tmp_path / "detected.json").source == source
+    assert read_features(tmp_path / "clicked.json").source is None
+    assert "source" not in json.loads((tmp_path / "clicked.json").read_text())
+
+
+def test_a_malformed_source_is_refused_naming_the_file(tmp_path):
+    doc = {"image_size": [10, 10], "features": {"nose_tip": {"a.png": [1, 2], "b.png": [3, 4]}},
+           "source": {"detector": "x"}}
+    (tmp_path / "f.json").write_text(json.dumps(doc))
+    with pytest.raises(SchemaError, match=r"f\.json: source"):
+        read_features(tmp_path / "f.json")
+
+
+def test_completion_takes_missing_labels_whole_and_keeps_the_clicked_ones():
+    clicked = {label: {"a.png": np.array([i, 0.0]), "b.png": np.array([i, 1.0])} for i, label in enumerate(LABELS[:7])}
+    detected = {label: {"a.png": np.array([50.0, i]), "b.png": np.array([60.0, i])} for i, label in enumerate(LABELS)}
+    source = {"detector": "d", "version": "1"}
+    completed, taken = complete_features(Features((99, 99), clicked), Features((99, 99), detected, source))
+    assert taken == list(LABELS[7:])
+    assert all(completed.points[l] is clicked[l] for l in LABELS[:7])
+    assert all(completed.points[l] is detected[l] for l in LABELS[7:])
+    assert completed.source == {**source, "labels": list(LABELS[7:])}
+
+
+# ---------------------------------------------------------------- the sanity check
+@pytest.mark.parametrize("name, yaw, pitch", [("sample", 40, 0), ("ict:1", 40, 0), ("ict:2", 40, 0), ("ict:3", 40, 0),
+                                              ("sample", 60, 0), ("ict:1", 60, 0), ("ict:3", 60, 0),
+                                              ("sample", 40, 20), ("ict:2", 40, 20)])
+def test_every_normal_synthetic_dataset_passes_the_sanity_check(subjects, name, yaw, pitch):
+    features = _projected(subjects[name], SynthParams(views=9, yaw_deg=yaw, pitch_deg=pitch, size=(1024, 1024)))
+    check_s1(features, name)
+
+
+@pytest.mark.parametrize("a, b", [("right_eye_outer", "left_eye_outer"), ("mouth_right", "mouth_left"),
+                                  ("nose_tip", "chin"), ("right_eye_inner", "right_eye_outer")])
+def test_swapped_labels_are_refused_naming_them(subjects, a, b):
+    features = _projected(subjects["ict:2"], SynthParams(views=9, yaw_deg=40, size=(1024, 1024)))
+    with pytest.raises(InputError, match=f"({a}|{b})"):
+        check_s1(_swap(features, a, b), "features.json")
+
+
+def test_reconstruct_refuses_swapped_eye_corners_before_calibration(subjects):
+    from o3dface.pipeline import reconstruct
+    features = _swap(_projected(subjects["sample"], SynthParams(views=9, size=(64, 64))),
+                     "right_eye_outer", "left_eye_outer")
+    images = {f"view_{i:02d}.png": np.zeros((64, 64, 3), np.uint8) for i in range(9)}
+    with pytest.raises(InputError, match="right_eye_outer.*left_eye_outer"):
+        reconstruct(images, features, progress=lambda m: None)
+
+
+# ---------------------------------------------------------------- the detector
+@pytest.fixture(scope="module")
+def rendered_sample(tmp_path_factory, subjects):
+    pytest.importorskip("mediapipe")
+    out = tmp_path_factory.mktemp("landmarks") / "sample"
+    make_dataset(subjects["sample"], out, SynthParams(views=5, yaw_deg=40, size=(1024, 1024)))
+    return out
+
+
+def test_landmarks_command_writes_checked_detections_near_the_true_landmarks(rendered_sample, tmp_path, capsys):
+    from o3dface.landmarks.detect import detect_faces
+    from o3dface.landmarks.refine import DEFINITIONS
+    assert main(["landmarks", str(rendered_sample), "--out", str(tmp_path / "features.json")]) == 0
+    found, truth = read_features(tmp_path / "features.json"), read_features(rendered_sample / "features.json")
+    assert found.source["detector"] == "mediapipe.face_mesh" and found.source["version"] == "0.10.14"
+    assert sorted(found.points) == sorted(LABELS)
+    check_s1(found)
+    images = {p.name: read_image(p) for p in sorted((rendered_sample / "images").glob("*.png"))}
+    raw = detect_faces(images)
+
+    def errors(position):
+        return np.array([np.linalg.norm(position(label, view) - xy) for label, per_view in truth.points.items()
+                         for view, xy in per_view.items() if view in found.points[label]])
+    refined = errors(lambda label, view: found.points[label][view])
+    detected = errors(lambda label, view: raw[view].xy[DEFINITIONS[label]])
+    assert len(refined) >= 0.8 * sum(map(len, truth.points.values()))
+    assert np.median(refined) <= np.median(detected) and np.median(refined) < 8.0
