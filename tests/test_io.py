@@ -286,5 +286,5 @@ def test_reports_become_json(tmp_path):
     doc = io.jsonable({"f": feats, "n": np.int64(3), "x": float("nan"), "a": np.eye(2), "p": tmp_path})
     io.write_json(tmp_path / "r.json", doc)
     back = json.loads((tmp_path / "r.json").read_text())
-    assert back == {"f": {"size": [4, 4], "points": {"chin": {"a.png": [1.0, 2.0]}}}, "n": 3, "x": None,
+    assert back == {"f": {"size": [4, 4], "points": {"chin": {"a.png": [1.0, 2.0]}}, "source": None}, "n": 3, "x": None,
                     "a": [[1.0, 0.0], [0.0, 1.0]], "p": str(tmp_path)}
