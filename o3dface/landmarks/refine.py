@@ -42,10 +42,12 @@ class LandmarkParams:
     25-30° on, mouth corners from 35-40°, outer eye corners stay visible to 40° on the
     ICT heads). refine: the NCC refinement (`features.ClickParams`): detections scatter
     by 3-8 px from view to view, hence the wider search and the larger click sigma than
-    for clicks. outlier_px: a detection farther than this from its refined track is
-    replaced by the track's position there."""
+    for clicks (measured on the sample, ict:2, ict:3, ict:5: median error 5.2, 5.0, 7.7,
+    7.2 px with this; 6.5, 8.8, 10.8, 9.5 px unrefined; 7.3, 9.5, 3.8, 7.7 px moved to
+    the reference view's match instead of chained). outlier_px: a detection farther than
+    this from its refined track is replaced by the track's position there."""
     hide_deg: dict = field(default_factory=lambda: {"eye_inner": 25.0, "mouth": 35.0, "eye_outer": 50.0})
-    refine: ClickParams = ClickParams(mode="chain", search_px=12, click_sigma_px=4.0, match_sigma_px=0.5,
+    refine: ClickParams = ClickParams(mode="chain", search_px=20, click_sigma_px=4.0, match_sigma_px=0.5,
                                       min_ncc=0.6)
     outlier_px: float = 8.0
 
