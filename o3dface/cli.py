@@ -127,6 +127,10 @@ def _reconstruct(folder: Path, features: Path | None, generic: str, out: Path, r
     else:
         clicks = read_features(features, image_size=next(iter(photos.values())).shape[1::-1], views=list(photos))
         features = _complete(clicks, photos, features)
+    unseen = sorted(set(photos) - set(features.views()))
+    if unseen:  # no S1 point there (no face found): the view cannot be placed
+        say(f"[landmarks] no labelled point in {', '.join(unseen)}: left out")
+        photos = {name: image for name, image in photos.items() if name not in unseen}
     result = reconstruct(photos, features, generic, cache_dir=out / ".stages", resume=resume, progress=say)
     return write_outputs(result, out, protect)
 

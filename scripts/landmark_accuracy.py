@@ -4,7 +4,10 @@ the true landmark projections).
 
 Per dataset and label: the median and maximum distance (px) from the truth of the
 detector's point (`raw`) and of the refined landmark (`refined`), over the views where
-both exist, and how many true sightings were found. --write OUT keeps each dataset's
+both exist, and how many true sightings were found. Then how consistent the detector's
+478 points are across views: each triangulated (DLT) with the true cameras, the median
+and 90th percentile of its reprojection errors (px), the test of whether they could
+serve as extra labelled correspondences beside S2's sub-pixel tracks. --write OUT keeps each dataset's
 detected features.json as OUT/<name>/features.json.
 
     python scripts/landmark_accuracy.py data/sample data/ict1 data/ict2 data/ict3
@@ -17,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from o3dface.io import read_features, write_features
+from o3dface.io import read_cameras, read_features, write_features
 from o3dface.labels import LABELS
 from o3dface.landmarks import find_landmarks
 from o3dface.landmarks.detect import detect_faces
@@ -54,7 +57,23 @@ def main(argv=None) -> int:
         e_raw, e_ref = np.concatenate(every_raw), np.concatenate(every_refined)
         print(f"{folder.name:<10} {'all':<16} {len(e_ref):>7} {np.median(e_raw):8.1f} {e_raw.max():8.1f} "
               f"{np.median(e_ref):8.1f} {e_ref.max():8.1f}")
+        spread = _reprojection_errors(raw, read_cameras(folder / "cameras.json"))
+        print(f"{folder.name:<10} all 478 detector points triangulated with the true cameras: reprojection "
+              f"median {np.median(spread):.2f} px, 90th percentile {np.percentile(spread, 90):.2f} px")
     return 0
+
+
+def _reprojection_errors(detections: dict, cameras) -> np.ndarray:
+    """(views, 478) reprojection errors of every detector point triangulated (DLT) in the views with a face."""
+    views = sorted(detections)
+    P = np.array([cameras.projection(v) for v in views])              # (V, 3, 4)
+    xy = np.array([detections[v].xy for v in views])                  # (V, n, 2)
+    rows = np.concatenate([xy[..., :1] * P[:, None, 2] - P[:, None, 0],
+                           xy[..., 1:] * P[:, None, 2] - P[:, None, 1]])  # (2V, n, 4)
+    X = np.linalg.svd(np.moveaxis(rows, 1, 0))[2][:, -1]
+    X = np.hstack([X[:, :3] / X[:, 3:], np.ones((len(X), 1))])
+    projected = np.einsum("vij,nj->vni", P, X)
+    return np.linalg.norm(projected[..., :2] / projected[..., 2:] - xy, axis=2)
 
 
 if __name__ == "__main__":
