@@ -116,11 +116,13 @@ def _reconstruct(folder: Path, features: Path | None, generic: str, out: Path, r
     """Reconstruct from `folder`'s photos and `features` (None: the landmarks are detected;
     a file lacking labels is completed with detected ones, and says so)."""
     from .io import read_features, refuse_overwrite
+    from .landmarks import check_s1
     from .pipeline import load_images, reconstruct, write_outputs
     protect = (folder,) if features is None else (folder, features)
     refuse_overwrite(out, protect)
     images = folder / "images" if (folder / "images").is_dir() else folder
     photos = load_images(images)
+    source = folder if features is None else features
     if features is None:
         say(f"[landmarks] no features.json in {folder}: finding the nine landmarks in the photographs")
         features, _ = _find_landmarks(photos)
@@ -131,6 +133,7 @@ def _reconstruct(folder: Path, features: Path | None, generic: str, out: Path, r
     if unseen:  # no S1 point there (no face found): the view cannot be placed
         say(f"[landmarks] no labelled point in {', '.join(unseen)}: left out")
         photos = {name: image for name, image in photos.items() if name not in unseen}
+    check_s1(features, source)  # the pipeline checks too; here the message can name the file
     result = reconstruct(photos, features, generic, cache_dir=out / ".stages", resume=resume, progress=say)
     return write_outputs(result, out, protect)
 
@@ -139,9 +142,15 @@ def _complete(clicks, photos: dict, path: Path):
     """Clicks lacking some of the nine labels, completed label by label with detections."""
     from .labels import LABELS
     from .landmarks import complete_features
-    if all(label in clicks.points for label in LABELS):
+    missing = [label for label in LABELS if label not in clicks.points]
+    if not missing:
         return clicks
-    completed, taken = complete_features(clicks, _find_landmarks(photos)[0])
+    try:
+        found = _find_landmarks(photos)[0]
+    except InputError as error:
+        raise InputError(path, f"too few labels: {', '.join(missing)} missing, and the photographs could not "
+                               f"supply them ({error})") from None
+    completed, taken = complete_features(clicks, found)
     if taken:
         say(f"[landmarks] {path} lacks {', '.join(taken)}: detected in the photographs; the other labels "
             "are the file's")

@@ -55,12 +55,24 @@ def test_missing_image_folder_is_named(capsys, tmp_path):
 
 @pytest.mark.parametrize("bad, problem", [
     ("features_nan.json", "NaN"), ("features_unknown_label.json", "unknown label 'left_ear'"),
-    ("features_outside.json", "outside"), ("features_one_view.json", "clicked in view_02.png only"),
-    ("features_too_few_labels.json", "too few labels")])
+    ("features_outside.json", "outside"), ("features_one_view.json", "clicked in view_02.png only")])
 def test_bad_features_file_is_named(capsys, dataset, tmp_path, bad, problem):
     err = run_fails(capsys, ["reconstruct", dataset, "--features", BAD / bad, "--out", tmp_path / "out"],
                     bad, tmp_path / "out")
     assert problem in err
+
+
+def test_a_file_lacking_labels_is_completed_by_detection_and_checked(capsys, dataset, tmp_path):
+    """Its one click (nose_tip at the image centre in every view) does not fit the
+    detected eyes and mouth: the completed set is refused by the sanity check, in one
+    line after the line saying which labels were detected."""
+    pytest.importorskip("mediapipe")
+    bad = BAD / "features_too_few_labels.json"
+    assert main(["reconstruct", str(dataset), "--features", str(bad), "--out", str(tmp_path / "out")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert any("lacks right_eye_outer" in line and "detected in the photographs" in line for line in lines)
+    assert lines[-1].startswith(f"o3dface: error: {bad}: ") and "look swapped" in lines[-1]
+    assert not any("Traceback" in line for line in lines)
 
 
 @pytest.mark.parametrize("bad, problem", [

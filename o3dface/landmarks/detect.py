@@ -8,6 +8,10 @@ in the units of x (times the image width), relative to the face's centre.
 """
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,16 +46,33 @@ def detect_faces(images: dict) -> dict[str, Detection]:
     """{view: (h, w, 3) uint8 RGB} -> {view: Detection} for the views where a face was
     found (one face a view, the most confident). One detector serves every view."""
     detector_version()
-    from mediapipe.python.solutions.face_mesh import FaceMesh
     found = {}
-    with FaceMesh(static_image_mode=True, max_num_faces=1, refine_landmarks=True,
-                  min_detection_confidence=0.5) as mesh:
-        for name in sorted(images):
-            image = np.ascontiguousarray(images[name], dtype=np.uint8)
-            result = mesh.process(image)
-            if result.multi_face_landmarks:
-                found[name] = _detection(result.multi_face_landmarks[0].landmark, image.shape)
+    with _quiet(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # protobuf's deprecation notices inside mediapipe
+        from mediapipe.python.solutions.face_mesh import FaceMesh
+        with FaceMesh(static_image_mode=True, max_num_faces=1, refine_landmarks=True,
+                      min_detection_confidence=0.5) as mesh:
+            for name in sorted(images):
+                image = np.ascontiguousarray(images[name], dtype=np.uint8)
+                result = mesh.process(image)
+                if result.multi_face_landmarks:
+                    found[name] = _detection(result.multi_face_landmarks[0].landmark, image.shape)
     return found
+
+
+@contextlib.contextmanager
+def _quiet():
+    """Silence what mediapipe's C++ side (glog, absl, TensorFlow Lite) writes to the
+    process's stderr, so the command line keeps its one-line errors."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 def _detection(landmarks, shape) -> Detection:
