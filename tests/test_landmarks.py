@@ -135,3 +135,39 @@ def test_landmarks_command_writes_checked_detections_near_the_true_landmarks(ren
     detected = errors(lambda label, view: raw[view].xy[DEFINITIONS[label]])
     assert len(refined) >= 0.8 * sum(map(len, truth.points.values()))
     assert np.median(refined) <= np.median(detected) and np.median(refined) < 8.0
+
+
+class _Captured(InputError):
+    pass
+
+
+def _capture_reconstruct(monkeypatch):
+    """Replace the pipeline's reconstruction by one that keeps the S1 set it is given and stops."""
+    seen = {}
+
+    def reconstruct(images, features, *args, **kwargs):
+        seen.update(images=images, features=features)
+        raise _Captured("stopped", "before calibration")
+    monkeypatch.setattr("o3dface.pipeline.reconstruct", reconstruct)
+    return seen
+
+
+def test_reconstruct_without_features_json_detects_the_landmarks_and_says_so(rendered_sample, tmp_path,
+                                                                            monkeypatch, capsys):
+    import shutil
+    photos = tmp_path / "photos"
+    shutil.copytree(rendered_sample / "images", photos)
+    seen = _capture_reconstruct(monkeypatch)
+    assert main(["reconstruct", str(photos), "--out", str(tmp_path / "out")]) == 2
+    assert "no features.json" in capsys.readouterr().err
+    assert seen["features"].source["detector"] == "mediapipe.face_mesh"
+    assert sorted(seen["features"].points) == sorted(LABELS)
+
+
+def test_a_complete_features_json_wins_over_detection(rendered_sample, tmp_path, monkeypatch, capsys):
+    seen = _capture_reconstruct(monkeypatch)
+    assert main(["reconstruct", str(rendered_sample), "--out", str(tmp_path / "out")]) == 2
+    assert "[landmarks]" not in capsys.readouterr().err
+    given = read_features(rendered_sample / "features.json")
+    assert seen["features"].source is None
+    assert {l: sorted(pv) for l, pv in seen["features"].points.items()} == {l: sorted(pv) for l, pv in given.points.items()}
