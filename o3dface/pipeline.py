@@ -103,7 +103,8 @@ def reconstruct(images, features, generic: str | None = None, *,
                                    lambda: _texture(mesh, cameras, photos, deform_report.head_frame, params.texture),
                                    lambda t: f"{t[1].views_used} views, {t[1].texels_covered} texels seen")
     report = {"stages": run.timings, "s1_source": clicks.source or "clicks", "features": tracks.report,
-              "calibration": calibration.report, "calibration_rmse_px": calibration.rmse, "s1_points": len(s1), "s2_points": len(s2),
+              "calibration": calibration.report, "calibration_rmse_px": calibration.rmse, "s1_points": len(s1),
+              "s2_points": len(s2),
               "deformation": deform_report.summary(), "texture": texture_report}
     landmarks = {k: vertices[i] for k, i in deform_report.labels.items()}
     return Result(_textured_mesh(textured), cameras, s1, s2, landmarks, deform_report.head_frame, report,
