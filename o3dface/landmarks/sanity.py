@@ -33,8 +33,9 @@ _RIGHT_TO_LEFT = ("right_eye_outer", "right_eye_inner", "left_eye_inner", "left_
 class SanityParams:
     """Proportions a face keeps in views up to ±60° of yaw and 20° of pitch: the outer
     eye corners' distance over the eye-to-mouth distance within [min_ratio, max_ratio]
-    (measured 0.5-1.6 on the sample and ICT identities from 0° to ±60°); orders must hold
-    by `tolerance` x the eye-to-mouth distance (detections near a profile touch)."""
+    (measured 0.33-1.40 on the exact landmarks of the sample and ict:1-3 at ±40° and
+    ±60° of yaw and 20° of pitch); orders must hold by `tolerance` x the eye-to-mouth
+    distance (detections near a profile touch)."""
     min_ratio: float = 0.25
     max_ratio: float = 3.0
     tolerance: float = 0.05
