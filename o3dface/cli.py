@@ -115,56 +115,16 @@ def run_reconstruct(args) -> int:
 
 def _reconstruct(folder: Path, features: Path | None, generic: str, out: Path, resume: bool) -> dict:
     """Reconstruct from `folder`'s photos and `features` (None: the landmarks are detected;
-    a file lacking labels is completed with detected ones, and says so)."""
-    from .io import read_features, refuse_overwrite
-    from .landmarks import check_s1
+    a file lacking labels is completed with detected ones; `landmarks.supply`)."""
+    from .io import refuse_overwrite
+    from .landmarks.supply import s1_for_photos
     from .pipeline import load_images, reconstruct, write_outputs
     protect = (folder,) if features is None else (folder, features)
     refuse_overwrite(out, protect)
     images = folder / "images" if (folder / "images").is_dir() else folder
-    photos = load_images(images)
-    source = folder if features is None else features
-    if features is None:
-        say(f"[landmarks] no features.json in {folder}: finding the nine landmarks in the photographs")
-        features, _ = _find_landmarks(photos)
-    else:
-        clicks = read_features(features, image_size=next(iter(photos.values())).shape[1::-1], views=list(photos))
-        features = _complete(clicks, photos, features)
-    unseen = sorted(set(photos) - set(features.views()))
-    if unseen:  # no S1 point there (no face found): the view cannot be placed
-        say(f"[landmarks] no labelled point in {', '.join(unseen)}: left out")
-        photos = {name: image for name, image in photos.items() if name not in unseen}
-    check_s1(features, source)  # the pipeline checks too; here the message can name the file
-    result = reconstruct(photos, features, generic, cache_dir=out / ".stages", resume=resume, progress=say)
+    clicks, photos = s1_for_photos(load_images(images), features, folder, say)
+    result = reconstruct(photos, clicks, generic, cache_dir=out / ".stages", resume=resume, progress=say)
     return write_outputs(result, out, protect)
-
-
-def _complete(clicks, photos: dict, path: Path):
-    """Clicks lacking some of the nine labels, completed label by label with detections."""
-    from .labels import LABELS
-    from .landmarks import complete_features
-    missing = [label for label in LABELS if label not in clicks.points]
-    if not missing:
-        return clicks
-    try:
-        found = _find_landmarks(photos)[0]
-    except InputError as error:
-        raise InputError(path, f"too few labels: {', '.join(missing)} missing, and the photographs could not "
-                               f"supply them ({error})") from None
-    completed, taken = complete_features(clicks, found)
-    if taken:
-        say(f"[landmarks] {path} lacks {', '.join(taken)}: detected in the photographs; the other labels "
-            "are the file's")
-    return completed
-
-
-def _find_landmarks(photos: dict):
-    from .landmarks import find_landmarks
-    features, report = find_landmarks(photos)
-    say(f"[landmarks] {features.source['detector']} {features.source['version']}: a face in "
-        f"{len(report.found)}/{len(photos)} views, {len(features.points)} labels, "
-        f"{sum(map(len, features.points.values()))} points ({sum(report.seconds.values()):.1f} s)")
-    return features, report
 
 
 # ---------------------------------------------------------------- calibrate
@@ -385,15 +345,12 @@ def add_landmarks(commands) -> None:
 def run_landmarks(args) -> int:
     from .io import refuse_overwrite, write_features
     from .landmarks import check_s1
+    from .landmarks.supply import detect_and_say
     from .pipeline import load_images
     refuse_overwrite(args.out, (args.dir,))
-    photos = load_images(args.dir / "images" if (args.dir / "images").is_dir() else args.dir)
-    features, report = _find_landmarks(photos)
+    features = detect_and_say(load_images(args.dir / "images" if (args.dir / "images").is_dir() else args.dir), say)
     check_s1(features, args.dir)
-    write_features(args.out, features, (args.dir,))
-    if report.missed:
-        print(f"no face found in {', '.join(report.missed)}")
-    print(f"wrote {args.out}")
+    print(f"wrote {write_features(args.out, features, (args.dir,))}")
     return 0
 
 

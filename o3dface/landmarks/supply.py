@@ -1,0 +1,59 @@
+"""Where a reconstruction's S1 comes from: a features.json given wins; without one the
+nine labels are detected; one that lacks labels is completed label by label with
+detections (`refine.complete_features`). Each case says what it did, the set is checked
+(`sanity.check_s1`, naming the file or the folder), and a view left with no labelled
+point (no face found there) is left out: nothing could place its camera."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+from ..errors import InputError
+from ..io import Features, read_features
+from ..labels import LABELS
+from .refine import complete_features, find_landmarks
+from .sanity import check_s1
+
+
+def s1_for_photos(photos: dict, path: Path | None, folder: Path,
+                  say: Callable[[str], None]) -> tuple[Features, dict]:
+    """(the checked S1 set, the photos it places) for `photos` {name: (h, w, 3) uint8}
+    from `folder`, with the features.json at `path` (None: there is none)."""
+    if path is None:
+        say(f"[landmarks] no features.json in {folder}: finding the nine landmarks in the photographs")
+        features = detect_and_say(photos, say)
+    else:
+        h, w = next(iter(photos.values())).shape[:2]
+        features = _completed(read_features(path, image_size=(w, h), views=list(photos)), photos, path, say)
+    unseen = sorted(set(photos) - set(features.views()))
+    if unseen:
+        say(f"[landmarks] no labelled point in {', '.join(unseen)}: left out")
+        photos = {name: image for name, image in photos.items() if name not in unseen}
+    check_s1(features, folder if path is None else path)
+    return features, photos
+
+
+def detect_and_say(photos: dict, say: Callable[[str], None]) -> Features:
+    """The detected S1 set (`refine.find_landmarks`), with one line on what was found."""
+    features, report = find_landmarks(photos)
+    missed = f"; no face in {', '.join(report.missed)}" if report.missed else ""
+    say(f"[landmarks] {features.source['detector']} {features.source['version']}: a face in "
+        f"{len(report.found)}/{len(photos)} views, {len(features.points)} labels, "
+        f"{sum(map(len, features.points.values()))} points ({sum(report.seconds.values()):.1f} s){missed}")
+    return features
+
+
+def _completed(clicks: Features, photos: dict, path: Path, say) -> Features:
+    missing = [label for label in LABELS if label not in clicks.points]
+    if not missing:
+        return clicks
+    try:
+        found = detect_and_say(photos, say)
+    except InputError as error:
+        raise InputError(path, f"too few labels: {', '.join(missing)} missing, and the photographs could not "
+                               f"supply them ({error})") from None
+    completed, taken = complete_features(clicks, found)
+    if taken:
+        say(f"[landmarks] {path} lacks {', '.join(taken)}: detected in the photographs; the other labels "
+            "are the file's")
+    return completed
