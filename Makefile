@@ -24,7 +24,8 @@ system-deps:
 $(VENV)/.installed: pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test,bench]'
+	$(PY) -m pip install -q -e '.[test,bench,landmarks]'
+	$(PY) -m pip install -q --no-deps mediapipe==0.10.14
 	@touch $@
 
 # npm packages the tests use (the Khronos glTF validator), into the git-ignored .cache/.

@@ -47,7 +47,7 @@ def _check_out(args) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="o3dface", description="Textured 3D heads from a few uncalibrated photographs.")
     commands = parser.add_subparsers(title="commands", required=True, metavar="COMMAND", parser_class=_Parser)
-    for add in (add_demo, add_reconstruct, add_calibrate, add_evaluate, add_synth, add_render):
+    for add in (add_demo, add_reconstruct, add_calibrate, add_evaluate, add_synth, add_render, add_landmarks):
         add(commands)
     return parser
 
@@ -104,7 +104,8 @@ def add_reconstruct(commands) -> None:
                                         "head.obj/.ply/.glb, cameras.json, points, report.json, report.html, "
                                         "colmap/ and snapshots.")
     p.add_argument("dir", type=Path, help="folder of photographs (or holding images/)")
-    p.add_argument("--features", type=Path, help="features.json with the clicks (default: DIR/features.json)")
+    p.add_argument("--features", type=Path, help="features.json with the clicks (default: DIR/features.json; "
+                                                 "without one the landmarks are detected, a partial one is completed)")
     p.add_argument("--generic", default="dense", help="generic head: coarse, dense or a mesh path (default: dense)")
     p.add_argument("--out", required=True, type=Path, help="output folder (not inside DIR)")
     p.add_argument("--resume", action="store_true", help="reuse the stages a previous run into --out finished")
@@ -112,19 +113,26 @@ def add_reconstruct(commands) -> None:
 
 
 def run_reconstruct(args) -> int:
-    written = _reconstruct(args.dir, args.features or args.dir / "features.json", args.generic, args.out, args.resume)
+    features = args.features or args.dir / "features.json"
+    if args.features is None and not features.is_file():
+        features = None
+    written = _reconstruct(args.dir, features, args.generic, args.out, args.resume)
     for path in written.values():
         print(f"wrote {path}")
     return 0
 
 
-def _reconstruct(folder: Path, features: Path, generic: str, out: Path, resume: bool) -> dict:
+def _reconstruct(folder: Path, features: Path | None, generic: str, out: Path, resume: bool) -> dict:
+    """Reconstruct from `folder`'s photos and `features` (None: the landmarks are detected;
+    a file lacking labels is completed with detected ones; `landmarks.supply`)."""
     from .io import refuse_overwrite
-    from .pipeline import reconstruct, write_outputs
-    protect = (folder, features)
+    from .landmarks.supply import s1_for_photos
+    from .pipeline import load_images, reconstruct, write_outputs
+    protect = (folder,) if features is None else (folder, features)
     refuse_overwrite(out, protect)
     images = folder / "images" if (folder / "images").is_dir() else folder
-    result = reconstruct(images, features, generic, cache_dir=out / ".stages", resume=resume, progress=say)
+    clicks, photos = s1_for_photos(load_images(images), features, folder, say)
+    result = reconstruct(photos, clicks, generic, cache_dir=out / ".stages", resume=resume, progress=say)
     return write_outputs(result, out, protect)
 
 
@@ -329,6 +337,30 @@ def run_render(args) -> int:
     protect = tuple(p for p in (args.mesh, args.texture) if p is not None)
     for path in snapshots(mesh, args.out, params, protect=protect):
         print(path)
+    return 0
+
+
+# ---------------------------------------------------------------- landmarks
+def add_landmarks(commands) -> None:
+    p = commands.add_parser("landmarks", help="find the nine S1 landmarks in the photographs (no clicks)",
+                            description="Detect the face in every photograph of DIR (or DIR/images) with "
+                                        "MediaPipe's face mesh, take the nine labels in the views that see them, "
+                                        "refine them by NCC across views, check them, and write features.json "
+                                        "with its \"source\".")
+    p.add_argument("dir", type=Path, help="folder of photographs (or holding images/)")
+    p.add_argument("--out", required=True, type=Path, help="features.json to write (not inside DIR)")
+    p.set_defaults(run=run_landmarks)
+
+
+def run_landmarks(args) -> int:
+    from .io import refuse_overwrite, write_features
+    from .landmarks import check_s1
+    from .landmarks.supply import detect_and_say
+    from .pipeline import load_images
+    refuse_overwrite(args.out, (args.dir,))
+    features = detect_and_say(load_images(args.dir / "images" if (args.dir / "images").is_dir() else args.dir), say)
+    check_s1(features, args.dir)
+    print(f"wrote {write_features(args.out, features, (args.dir,))}")
     return 0
 
 
