@@ -175,7 +175,8 @@ def ncc_patches(grey: np.ndarray, xy: np.ndarray, patch: int) -> np.ndarray:
     the dot product of two rows is their NCC."""
     half = patch // 2
     padded = np.pad(np.asarray(grey, np.float32), half, mode="reflect")
-    col, row = (np.rint(xy).astype(int) + half).T
+    h, w = np.shape(grey)[:2]
+    col, row = (np.clip(np.rint(xy), 0, [w - 1, h - 1]).astype(int) + half).T  # a point on the border's edge
     offsets = np.arange(-half, half + 1)
     rows = padded[row[:, None, None] + offsets[None, :, None], col[:, None, None] + offsets[None, None, :]]
     flat = rows.reshape(len(xy), patch * patch)

@@ -28,9 +28,11 @@ from .observations import Observations
 @dataclass(frozen=True)
 class BundleParams:
     """free_principal_point: estimate it (else held at the image centre, the a priori
-    assumption); max_evaluations: Levenberg-Marquardt steps tried; tolerance: stop
+    assumption); hold_focal: keep the focal length as given (known from the user or
+    chosen by a sweep; its standard deviation is then NaN); max_evaluations: Levenberg-Marquardt steps tried; tolerance: stop
     when a step lowers the cost by less than this fraction."""
     free_principal_point: bool = False
+    hold_focal: bool = False
     max_evaluations: int = 50
     tolerance: float = 1e-10
 
@@ -58,7 +60,7 @@ def bundle_adjust(K, R, t, points, obs: Observations, reference: int, unit_px: f
     and their sightings are ignored. Returns the refined calibration."""
     obs = obs.select(np.isfinite(points[obs.track, 0]))
     state = _State(K.copy(), R.copy(), t.copy(), points.copy())
-    free = _free_columns(len(R), reference, t, 3 if params.free_principal_point else 1)
+    free = _free_columns(len(R), reference, t, 3 if params.free_principal_point else 1, params.hold_focal)
     residual = state.residuals(obs)
     cost, damping, steps = float(residual @ residual), 1e-3, 0
     system = _NormalEquations(state, obs, residual, free)  # always linearised at `state`
@@ -79,7 +81,8 @@ def bundle_adjust(K, R, t, points, obs: Observations, reference: int, unit_px: f
     errors = np.linalg.norm(residual.reshape(-1, 2), axis=1) * unit_px
     sigma2 = cost / max(len(residual) - len(free.index) - 3 * len(np.unique(obs.track)), 1)
     std = np.full(3, np.nan)
-    std[:free.n_intrinsic] = system.intrinsic_std(sigma2) * unit_px
+    if not params.hold_focal:
+        std[:free.n_intrinsic] = system.intrinsic_std(sigma2) * unit_px
     known = np.zeros(len(points), bool)
     known[obs.track] = True
     out_points = np.where(known[:, None], state.points, np.nan)
@@ -125,11 +128,11 @@ class _Columns:
         self.index = np.setdiff1d(np.arange(self.n_total), held)
 
 
-def _free_columns(n_views: int, reference: int, t: np.ndarray, n_intrinsic: int) -> _Columns:
+def _free_columns(n_views: int, reference: int, t: np.ndarray, n_intrinsic: int, hold_focal: bool) -> _Columns:
     scale_view = int(np.argmax(np.abs(t).max(axis=1)))
     start = n_intrinsic + 6 * np.arange(n_views)
-    held = np.concatenate([start[reference] + np.arange(6),
-                           [start[scale_view] + 3 + int(np.argmax(np.abs(t[scale_view])))]])
+    held = np.concatenate([[0] if hold_focal else [], start[reference] + np.arange(6),
+                           [start[scale_view] + 3 + int(np.argmax(np.abs(t[scale_view])))]]).astype(int)
     return _Columns(n_views, n_intrinsic, held)
 
 

@@ -10,7 +10,7 @@ stages fix the scale).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -18,7 +18,10 @@ from ..errors import DegenerateInputError, InputError
 from .bundle import BundleParams, bundle_adjust
 from .observations import ImageFrame, Observations
 from .projective import ProjectiveParams, reconstruct_projective, reprojection_errors, triangulate_robust
-from .selfcalib import SelfCalibParams, self_calibrate
+from .selfcalib import SelfCalibParams, self_calibrate, upgrade_for_focal
+
+
+SWEEP_TRACKS = 400  # tracks that score a field of view in the focal sweep (S1 and the strongest S2)
 
 
 @dataclass(frozen=True)
@@ -44,7 +47,12 @@ class CalibrationParams:
     the time. refine_all: then one more bundle adjustment over every track, started from
     that solution: the tilt of the cameras against their arc is a weak direction that the
     first tracks alone leave loose as the views grow (the sample at 17 views: 0.46° off
-    with 1,500 of 6,100 tracks, 0.08° after the adjustment over all)."""
+    with 1,500 of 6,100 tracks, 0.13° after the adjustment over all).
+    Where the focal length comes from: `focal_px` (pixels) known — from the user or a
+    photo's EXIF, named by `focal_source` — and held; else the self-calibration; and
+    when that finds no camera or the bundle adjustment refuses its focal length, with
+    `focal_sweep`, the horizontal field of view over `sweep_fov_deg` (5° steps, then 1°
+    about the best) scored by the reprojection RMSE of a bundle adjustment holding it."""
     projective: ProjectiveParams = ProjectiveParams()
     selfcalib: SelfCalibParams = SelfCalibParams()
     bundle: BundleParams = BundleParams()
@@ -56,6 +64,10 @@ class CalibrationParams:
     outlier_rounds: int = 2
     max_tracks: int = 1500
     refine_all: bool = True
+    focal_px: float | None = None
+    focal_source: str = "user"
+    focal_sweep: bool = True
+    sweep_fov_deg: tuple[float, float] = (20.0, 75.0)
     outlier_sigmas: float = 4.0
     min_outlier_px: float = 0.5
 
@@ -77,6 +89,7 @@ class CalibrationReport:
     focal_selfcalib_px: float
     intrinsic_std_px: np.ndarray
     max_rotation_deg: float
+    focal_source: str = "self-calibration"
     timings: dict = field(default_factory=dict)
 
 
@@ -123,32 +136,40 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
     projective = reconstruct_projective(obs, frame.scale, params.projective)
     timings["projective"], clock = time.perf_counter() - clock, time.perf_counter()
     reference = projective.reference_pair[0]
-    metric = self_calibrate(projective.P, projective.X, obs.select(projective.inliers),
-                            reference, params.selfcalib)
-    timings["selfcalib"], clock = time.perf_counter() - clock, time.perf_counter()
-    max_rotation = max_relative_rotation_deg(metric.R)
-    if max_rotation < params.min_rotation_deg:
-        raise DegenerateInputError("observations", f"the views span only {max_rotation:.1f}° of "
-                                   f"rotation (< {params.min_rotation_deg}°): too little to "
-                                   "self-calibrate")
     inliers = projective.inliers.copy()
-    result = bundle_adjust(metric.K, metric.R, metric.t, metric.points, obs.select(inliers),
-                           reference, frame.scale, params.bundle)
-    for _ in range(params.outlier_rounds):
-        points = _drop_outliers(result, obs, inliers, _outlier_threshold(result.errors, params))
-        if points is None:
-            break
-        result = bundle_adjust(result.K, result.R, result.t, points, obs.select(inliers),
-                               reference, frame.scale, params.bundle)
+    seen = obs.select(projective.inliers)
+    if params.focal_px is not None:
+        metric, source = upgrade_for_focal(projective.P, projective.X, seen, reference,
+                                           params.focal_px / frame.scale, params.selfcalib), params.focal_source
+    else:
+        try:
+            metric, source = self_calibrate(projective.P, projective.X, seen, reference, params.selfcalib), "self-calibration"
+        except DegenerateInputError:
+            if not params.focal_sweep:
+                raise
+            metric, source = None, "sweep"
+    timings["selfcalib"], clock = time.perf_counter() - clock, time.perf_counter()
+    if metric is not None:
+        _check_rotation(metric.R, params)
+        try:
+            result = _adjust_with_outlier_rounds(metric, obs, inliers, reference, frame, params, source != "self-calibration")
+            _check_result(result, frame, params, metric.K[0, 0] * frame.scale, source != "self-calibration")
+        except DegenerateInputError:
+            if source != "self-calibration" or not params.focal_sweep:
+                raise
+            metric, source, inliers = None, "sweep", projective.inliers.copy()
+    if metric is None:
+        metric, result = _focal_sweep(projective, obs, inliers, reference, frame, params)
+        _check_rotation(metric.R, params)
+    held = source != "self-calibration"
     timings["bundle"], clock = time.perf_counter() - clock, time.perf_counter()
-    _check_result(result, frame, params, metric.K[0, 0] * frame.scale)
     threshold = _outlier_threshold(result.errors, params) / frame.scale
     points, all_inliers, errors = _all_points(result, every, core, on_core, inliers, threshold)
     timings["triangulation"], clock = time.perf_counter() - clock, time.perf_counter()
     if params.refine_all and not core.all():
         result = bundle_adjust(result.K, result.R, result.t, points, every.select(all_inliers),
-                               reference, frame.scale, params.bundle)
-        _check_result(result, frame, params, metric.K[0, 0] * frame.scale)
+                               reference, frame.scale, replace(params.bundle, hold_focal=held))
+        _check_result(result, frame, params, metric.K[0, 0] * frame.scale, held)
         points, all_inliers, errors = _all_points(result, every, np.ones(every.n_tracks, bool),
                                                   np.ones(len(every.view), bool), all_inliers, threshold)
         timings["bundle_all"] = time.perf_counter() - clock
@@ -156,7 +177,7 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
         observations.n_views, observations.n_tracks, int(np.isfinite(points[:, 0]).sum()),
         len(every.view), int(all_inliers.sum()), projective.reference_pair, projective.rmse * frame.scale,
         metric.residual, metric.singular_values / metric.singular_values[0],
-        metric.K[0, 0] * frame.scale, result.intrinsic_std_px, max_rotation, timings)
+        metric.K[0, 0] * frame.scale, result.intrinsic_std_px, max_relative_rotation_deg(metric.R), source, timings)
     return Calibration(frame.matrix @ result.K, result.R, result.t, points,
                        _point_errors(every.track[all_inliers], errors[all_inliers] * frame.scale, len(points)),
                        all_inliers, result.rmse, report)
@@ -166,6 +187,63 @@ def max_relative_rotation_deg(R: np.ndarray) -> float:
     """Largest rotation angle (degrees) between two of the (n,3,3) rotations R."""
     cos = (np.einsum("aij,bij->ab", R, R) - 1) / 2
     return float(np.degrees(np.arccos(np.clip(cos, -1, 1))).max())
+
+
+def _check_rotation(R: np.ndarray, params: CalibrationParams) -> None:
+    max_rotation = max_relative_rotation_deg(R)
+    if max_rotation < params.min_rotation_deg:
+        raise DegenerateInputError("observations", f"the views span only {max_rotation:.1f}° of "
+                                   f"rotation (< {params.min_rotation_deg}°): too little to "
+                                   "self-calibrate")
+
+
+def _adjust_with_outlier_rounds(metric, obs: Observations, inliers: np.ndarray, reference: int,
+                                frame: ImageFrame, params: CalibrationParams, hold_focal: bool):
+    """The Euclidean bundle adjustment from a metric start, repeated without the outlying
+    sightings (marked in `inliers`, in place)."""
+    bundle = replace(params.bundle, hold_focal=hold_focal)
+    result = bundle_adjust(metric.K, metric.R, metric.t, metric.points, obs.select(inliers),
+                           reference, frame.scale, bundle)
+    for _ in range(params.outlier_rounds):
+        points = _drop_outliers(result, obs, inliers, _outlier_threshold(result.errors, params))
+        if points is None:
+            break
+        result = bundle_adjust(result.K, result.R, result.t, points, obs.select(inliers),
+                               reference, frame.scale, bundle)
+    return result
+
+
+def _focal_sweep(projective, obs: Observations, inliers: np.ndarray, reference: int,
+                 frame: ImageFrame, params: CalibrationParams):
+    """The focal length whose held bundle adjustment fits best, over the horizontal fields
+    of view `sweep_fov_deg`: every 5°, then every 1° about the best, each scored on the
+    first `SWEEP_TRACKS` tracks; the best then adjusted with all the first tracks and the
+    outlier rounds. Returns the metric start and that result (`inliers` updated in place)."""
+    width = (2 * frame.centre[0] + 1) / frame.scale  # the image's width, normalised
+    seen = obs.select(projective.inliers)
+    scored = obs.select(projective.inliers & (obs.track < SWEEP_TRACKS))
+    quick = replace(params.bundle, hold_focal=True, max_evaluations=10)
+
+    def start(fov: float):
+        return upgrade_for_focal(projective.P, projective.X, seen, reference,
+                                 width / 2 / np.tan(np.radians(fov) / 2), params.selfcalib)
+
+    def score(fov: float) -> float:
+        try:
+            metric = start(fov)
+        except DegenerateInputError:
+            return np.inf
+        return bundle_adjust(metric.K, metric.R, metric.t, metric.points, scored, reference, frame.scale, quick).rmse
+
+    lo, hi = params.sweep_fov_deg
+    scores = {fov: score(fov) for fov in np.arange(lo, hi + 1e-9, 5.0)}
+    best = min(scores, key=scores.get)
+    if not np.isfinite(scores[best]):
+        raise DegenerateInputError("observations", f"no field of view between {lo:g}° and {hi:g}° gives a "
+                                   "camera with the points in front of it: the views cannot be calibrated")
+    scores.update({fov: score(fov) for fov in np.arange(best - 4.0, best + 4.5, 1.0) if lo <= fov <= hi})
+    metric = start(min(scores, key=scores.get))
+    return metric, _adjust_with_outlier_rounds(metric, obs, inliers, reference, frame, params, True)
 
 
 def _check_counts(obs: Observations, params: CalibrationParams) -> None:
@@ -180,14 +258,17 @@ def _check_counts(obs: Observations, params: CalibrationParams) -> None:
                                    "points are seen in two views or more")
 
 
-def _check_result(result, frame: ImageFrame, params: CalibrationParams, selfcalib_focal: float) -> None:
+def _check_result(result, frame: ImageFrame, params: CalibrationParams, selfcalib_focal: float,
+                  focal_held: bool = False) -> None:
     """Refuse a bundle adjustment that diverged, left the focal length undetermined, or
-    moved it far from the self-calibration's."""
+    moved it far from the self-calibration's (the last two unless the focal was held)."""
     focal = result.K[0, 0] * frame.scale
     if not (focal > 0 and result.rmse <= params.max_rmse_px):
         raise DegenerateInputError("observations", f"the bundle adjustment did not converge "
                                    f"(focal {focal:.0f} px, RMSE {result.rmse:.1f} px): too "
                                    "little rotation or too much noise")
+    if focal_held:
+        return
     focal_std = result.intrinsic_std_px[0] / focal
     if not focal_std <= params.max_focal_std:
         raise DegenerateInputError("observations", f"the focal length is undetermined (±"

@@ -79,6 +79,25 @@ def self_calibrate(P: np.ndarray, X: np.ndarray, obs: Observations, reference: i
     return SelfCalibration(K, R, t, points, Q, H, singular_values, residual)
 
 
+def upgrade_for_focal(P: np.ndarray, X: np.ndarray, obs: Observations, reference: int, focal: float,
+                      params: SelfCalibParams = SelfCalibParams()) -> SelfCalibration:
+    """Metric cameras and points from a projective reconstruction for a known focal
+    length (normalised units; principal point at the centre, zero skew, unit aspect):
+    Q*∞ fitted linearly to it (`dual_quadric_for_focal`), made rank 3, upgraded. For
+    views that do not pin the focal length down, where `self_calibrate` finds no camera.
+    Raises `DegenerateInputError` if the points do not lie in front of the views."""
+    P = P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
+    Q = _rank3_semidefinite(dual_quadric_for_focal(P, focal))
+    H = metric_upgrade(Q)
+    R, t, points, in_front = euclidean_frame(P, X, H, obs)
+    if in_front < params.min_in_front:
+        raise DegenerateInputError("observations", f"a focal length of {focal:.3g} (normalised) puts only "
+                                   f"{100 * in_front:.0f}% of the points in front of the views")
+    R, t, points = to_reference_frame(R, t, points, reference)
+    K = np.array([[focal, 0.0, 0.0], [0.0, focal, 0.0], [0.0, 0.0, 1.0]])
+    return SelfCalibration(K, R, t, points, Q, H, np.full(10, np.nan), float("nan"))
+
+
 def _best_fit(P, X, obs, starts, params: SelfCalibParams):
     """The refined start with the smallest residual among those with a plausible focal
     length and the points in front of the cameras: (Q, K, residual, H, R, t, points)."""
