@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="o3dface", description="Textured 3D heads from a few uncalibrated photographs.")
     commands = parser.add_subparsers(title="commands", required=True, metavar="COMMAND", parser_class=_Parser)
-    for add in (add_demo, add_reconstruct, add_calibrate, add_evaluate, add_synth, add_render):
+    for add in (add_demo, add_reconstruct, add_calibrate, add_evaluate, add_synth, add_render, add_batch):
         add(commands)
     return parser
 
@@ -271,6 +271,41 @@ def run_render(args) -> int:
     for path in snapshots(mesh, args.out, params, protect=protect):
         print(path)
     return 0
+
+
+# ---------------------------------------------------------------- batch
+def add_batch(commands) -> None:
+    p = commands.add_parser("batch", help="reconstruct many subjects on Dask (laptop or cluster)",
+                            description="Reconstruct every subject of INPUT into OUT/<subject>/, one Dask task "
+                                        "a subject, evaluating those with a scan; skip subjects finished with "
+                                        "the same inputs and parameters; write OUT/summary.csv, summary.json and "
+                                        "contact_sheet.png. Exit code 0 when every subject succeeded, 1 otherwise.")
+    p.add_argument("input", type=Path, help="folder of subject folders (each as reconstruct takes it, with "
+                                            "scan.ply + landmarks.json to evaluate) or a .csv/.json manifest")
+    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument("--scheduler", help="address of a running Dask scheduler, e.g. tcp://HOST:8786 "
+                                       "(default: a LocalCluster on this machine)")
+    p.add_argument("--workers", type=int, help="LocalCluster worker processes (default: CPUs / threads)")
+    p.add_argument("--threads-per-worker", type=int, help="LocalCluster threads per worker (default: 1)")
+    p.add_argument("--memory-limit", default="auto", help="LocalCluster memory limit a worker, e.g. 4GiB "
+                                                          "(default: auto, the machine's memory shared equally)")
+    p.add_argument("--generic", default="dense", help="generic head of subjects that name none (default: dense)")
+    p.add_argument("--texture-size", type=int, default=1024, help="texture texels a side (default: 1024)")
+    p.add_argument("--snapshot-size", type=int, default=480, help="snapshot pixels a side (default: 480)")
+    p.set_defaults(run=run_batch)
+
+
+def run_batch(args) -> int:
+    from .batch import BatchParams, SubjectParams, run_batch as run
+    params = BatchParams(scheduler=args.scheduler, workers=args.workers,
+                         threads_per_worker=args.threads_per_worker or 1, memory_limit=args.memory_limit)
+    if args.scheduler and args.threads_per_worker is not None:
+        raise InputError("--scheduler", "a running scheduler has its own workers: give no --threads-per-worker with it")
+    defaults = SubjectParams(generic=args.generic, texture_size=args.texture_size, snapshot_size=args.snapshot_size)
+    result = run(args.input, args.out, params, defaults, progress=say)
+    for path in result.written.values():
+        print(f"wrote {path}")
+    return 0 if result.ok else 1
 
 
 def parse_size(text: str) -> tuple[int, int]:

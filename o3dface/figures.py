@@ -72,6 +72,23 @@ def histogram(values: np.ndarray, path: Path, label: str, bins: int = 40, size=(
     return write_image(path, image, protect)
 
 
+def tile_sheet(tiles: list[np.ndarray], labels: list[str], path: Path, tile: int = 192, protect=(),
+               max_side: int = 8192) -> Path:
+    """Images (each (h, w, 3), uint8 or float in [0, 1]) scaled to `tile` pixels square,
+    each labelled, in a near-square grid on white (tiles shrink so that no side passes
+    `max_side`: 10,000 heads still make one readable-size sheet); written as PNG."""
+    columns = int(np.ceil(np.sqrt(len(tiles))))
+    rows = int(np.ceil(len(tiles) / columns))
+    tile = max(16, min(tile, max_side // columns))
+    sheet = np.ones((rows * tile, columns * tile, 3))
+    for i, (image, text) in enumerate(zip(tiles, labels)):
+        image = np.asarray(image, float) / (255.0 if np.asarray(image).dtype == np.uint8 else 1.0)
+        small = cv2.resize(image, (tile, tile), interpolation=cv2.INTER_AREA)
+        r, c = divmod(i, columns)
+        sheet[r * tile:(r + 1) * tile, c * tile:(c + 1) * tile] = _label(small, text, tile / 480)
+    return write_image(path, sheet, protect)
+
+
 def _within(mesh: o3d.geometry.TriangleMesh, centre: np.ndarray, radius: float) -> o3d.geometry.TriangleMesh:
     """A copy of `mesh` without the triangles that reach outside the sphere."""
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
@@ -106,7 +123,9 @@ def _colour_bar(width: int, vmax: float, height: int = 48) -> np.ndarray:
     return image / 255.0
 
 
-def _label(image: np.ndarray, text: str) -> np.ndarray:
+def _label(image: np.ndarray, text: str, scale: float = 1.0) -> np.ndarray:
+    """`text` in black at the top left of a float image, sized for a 480-pixel tile times `scale`."""
     out = (np.clip(image, 0, 1) * 255).astype(np.uint8)
-    cv2.putText(out, text, (12, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (0, 0, 0), 2, cv2.LINE_AA)
+    cv2.putText(out, text, (max(2, round(12 * scale)), max(10, round(30 * scale))), cv2.FONT_HERSHEY_SIMPLEX,
+                0.9 * max(scale, 0.35), (0, 0, 0), max(1, round(2 * scale)), cv2.LINE_AA)
     return out / 255.0
