@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from o3dface.batch import BatchParams, SubjectParams, read_subjects, run_batch
+from o3dface.cli import main
 from o3dface.errors import InputError
 from o3dface.io import read_cameras, read_image
 from o3dface.synth import SynthParams, load_subject, make_dataset
@@ -159,6 +160,18 @@ def test_manifest_errors_name_the_file_and_subject(tmp_path):
     (tmp_path / "m.json").write_text(json.dumps({"subjects": [{"subject": "x", "images": "s", "generic": "coarse"}]}))
     [subject] = read_subjects(tmp_path / "m.json")
     assert subject.params.generic == "coarse" and subject.images == tmp_path / "s"
+
+
+def test_bad_batch_arguments_are_one_line_errors(tmp_path, capsys):
+    for argv, named in ((["batch", str(tmp_path / "none.csv"), "--out", str(tmp_path / "o")], "none.csv"),
+                        (["batch", str(tmp_path), "--out", str(tmp_path / "o"), "--scheduler", "tcp://h:1",
+                          "--workers", "2"], "--scheduler"),
+                        (["batch", str(tmp_path), "--out", str(tmp_path / "o"), "--memory-limit", "lots"],
+                         "--memory-limit")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("o3dface: error: ") and named in err[0], err
+    assert not (tmp_path / "o").exists()
 
 
 def test_batch_on_a_separate_scheduler_survives_a_killed_worker(first_run, dataset, tmp_path):

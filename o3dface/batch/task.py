@@ -25,12 +25,14 @@ ATTEMPTS = ".batch"
 
 
 def run_subject(subject: Subject, out: str | Path, run_id: str, subject_fingerprint: str,
-                threads: int = 1) -> dict:
+                threads: int | None = None) -> dict:
     """Reconstruct `subject` into `out/<id>/`, write its record there last, and return it
     (plain JSON-ready values). `threads` bounds OpenCV's thread pool in this process
-    (OpenMP and BLAS are bounded by the worker's environment, set before they load)."""
-    import cv2
-    cv2.setNumThreads(threads)
+    (None: OpenCV's default; OpenMP and BLAS follow the process's environment, read
+    when they load)."""
+    if threads is not None:
+        import cv2
+        cv2.setNumThreads(threads)
     folder = Path(out) / subject.id
     start = time.perf_counter()
     progress = _Progress(subject.id)

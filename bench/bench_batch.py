@@ -1,0 +1,97 @@
+"""o3dface batch against the same subjects one after the other: 8 synthetic ICT
+identities (9 views over +-40 degrees, 768x768, 0.5 px clicks, the pipeline's default
+settings, no evaluation), reconstructed serially in this process (with its default
+threads: OpenMP, BLAS and OpenCV as many as there are CPUs unless the environment says
+otherwise), then by `run_batch` on a LocalCluster of 2 workers with 1 thread each
+(OpenMP, BLAS and OpenCV held to 1), then by `run_batch` again over the finished batch
+(every subject skipped). Also: a LocalCluster's start-up and the scheduling cost of one
+task (500 empty ones). The datasets are kept in bench/out/batch/ for re-runs.
+"""
+from __future__ import annotations
+
+import os
+import resource
+import shutil
+import time
+from pathlib import Path
+
+from o3dface.batch import BatchParams, SubjectParams, read_subjects, run_batch
+from o3dface.batch.state import fingerprint
+from o3dface.batch.task import run_subject
+from o3dface.synth import SynthParams, load_subject, make_dataset
+
+TITLE = "Batch: 8 ICT subjects, 768x768, serial vs LocalCluster(2 workers x 1 thread)"
+SUBJECTS = int(os.environ.get("O3DFACE_BENCH_BATCH_SUBJECTS", "8"))
+HERE = Path(__file__).resolve().parent / "out" / "batch"
+
+
+def run() -> list[dict]:
+    manifest = _datasets(SUBJECTS)
+    load = os.getloadavg()[0]
+    for folder in ("serial", "batch"):
+        shutil.rmtree(HERE / folder, ignore_errors=True)
+    serial = _serial(manifest, HERE / "serial")
+    first = run_batch(manifest, HERE / "batch", BatchParams(workers=2, threads_per_worker=1), progress=lambda m: None)
+    again = run_batch(manifest, HERE / "batch", BatchParams(workers=2, threads_per_worker=1), progress=lambda m: None)
+    assert first.ok and all(r["status"] == "skipped" for r in again.records)
+    tasks = sum(r["seconds"] for r in first.records)
+    start_up, per_task = _overheads()
+    n = len(first.records)
+    row = lambda case, seconds, **extra: {"case": case, "seconds": seconds, "per_subject_s": seconds / n,
+                                          **{k: extra.get(k) for k in ("vs_serial", "cores_used", "note")}}
+    return [
+        row("serial, one process", serial["seconds"], vs_serial=1.0, cores_used=serial["cpu"] / serial["seconds"],
+            note=f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, OpenCV {serial['cv_threads']} "
+                 f"threads, {os.cpu_count()} CPUs, load average {load:.1f} before"),
+        row("batch, LocalCluster 2x1", first.seconds, vs_serial=serial["seconds"] / first.seconds,
+            note=f"task mean {tasks / n:.1f} s; overhead a task {(2 * first.seconds - tasks) / n:.2f} s "
+                 f"(2 x wall - sum of tasks, / subjects)"),
+        row("batch again (all finished)", again.seconds, vs_serial=serial["seconds"] / again.seconds,
+            note=f"{100 * again.seconds / first.seconds:.2f} % of the first batch"),
+        row("LocalCluster(2) start-up", start_up, note="cluster and client, no task"),
+        row("one empty task", per_task, note="500 tasks on 2 workers, per task"),
+    ]
+
+
+def _datasets(n: int) -> Path:
+    """ict:1 .. ict:n rendered into HERE/data (once) and a manifest of their images and clicks."""
+    lines = ["subject,images,features"]
+    for seed in range(1, n + 1):
+        folder = HERE / "data" / f"ict{seed}"
+        if not (folder / "features.json").is_file():
+            shutil.rmtree(folder, ignore_errors=True)
+            make_dataset(load_subject(f"ict:{seed}"), folder,
+                         SynthParams(views=9, yaw_deg=40.0, noise_px=0.5, size=(768, 768)))
+        lines.append(f"ict{seed},data/ict{seed}/images,data/ict{seed}/features.json")
+    manifest = HERE / "subjects.csv"
+    manifest.write_text("\n".join(lines) + "\n")
+    return manifest
+
+
+def _serial(manifest: Path, out: Path) -> dict:
+    """The subjects one after the other in this process, through the batch's own task."""
+    import cv2
+    subjects = read_subjects(manifest, SubjectParams())
+    cpu = resource.getrusage(resource.RUSAGE_SELF)
+    start = time.perf_counter()
+    for s in subjects:
+        record = run_subject(s, out, "serial", fingerprint(s))
+        assert record["status"] == "done", record
+    seconds = time.perf_counter() - start
+    used = resource.getrusage(resource.RUSAGE_SELF)
+    return {"seconds": seconds, "cpu": used.ru_utime - cpu.ru_utime + used.ru_stime - cpu.ru_stime,
+            "cv_threads": cv2.getNumThreads()}
+
+
+def _overheads() -> tuple[float, float]:
+    """A LocalCluster(2 workers x 1 thread)'s start-up, and the seconds one empty task costs."""
+    from distributed import Client, LocalCluster
+    start = time.perf_counter()
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
+            Client(cluster) as client:
+        start_up = time.perf_counter() - start
+        client.gather(client.map(abs, range(-20, 0)))  # warm
+        clock = time.perf_counter()
+        client.gather(client.map(abs, range(500)))
+        per_task = (time.perf_counter() - clock) / 500
+    return start_up, per_task
