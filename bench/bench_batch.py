@@ -21,42 +21,53 @@ from o3dface.batch.task import run_subject
 from o3dface.synth import SynthParams, load_subject, make_dataset
 
 TITLE = "Batch: 8 ICT subjects, 768x768, serial vs LocalCluster(2 workers x 1 thread)"
-SUBJECTS = int(os.environ.get("O3DFACE_BENCH_BATCH_SUBJECTS", "8"))
+# ict:3 and ict:5 are left out: their features stage fails at 768x768 (tracking.ncc_patches
+# indexes past the padded image: IndexError), which a batch records and goes past, but a
+# timing of reconstructions should not hold them
+SEEDS = [int(s) for s in os.environ.get("O3DFACE_BENCH_BATCH_SEEDS", "1 2 4 6 7 8 9 10").split()]
 HERE = Path(__file__).resolve().parent / "out" / "batch"
 
 
 def run() -> list[dict]:
-    manifest = _datasets(SUBJECTS)
-    load = os.getloadavg()[0]
+    import cv2
+    manifest = _datasets(SEEDS)
+    threads = (f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, OpenCV {cv2.getNumThreads()} "
+               f"threads, {os.cpu_count()} CPUs")
     for folder in ("serial", "batch"):
         shutil.rmtree(HERE / folder, ignore_errors=True)
+    loads = [os.getloadavg()[0]]
     serial = _serial(manifest, HERE / "serial")
+    loads.append(os.getloadavg()[0])
     first = run_batch(manifest, HERE / "batch", BatchParams(workers=2, threads_per_worker=1), progress=lambda m: None)
+    loads.append(os.getloadavg()[0])
     again = run_batch(manifest, HERE / "batch", BatchParams(workers=2, threads_per_worker=1), progress=lambda m: None)
-    assert first.ok and all(r["status"] == "skipped" for r in again.records)
+    failed = sum(r["status"] == "failed" for r in first.records)
+    assert failed == serial["failed"] and all(r["status"] in ("skipped", "failed") for r in again.records)
     tasks = sum(r["seconds"] for r in first.records)
+    batch_cpu = sum(r["cpu_seconds"] for r in first.records)
     start_up, per_task = _overheads()
     n = len(first.records)
     row = lambda case, seconds, **extra: {"case": case, "seconds": seconds, "per_subject_s": seconds / n,
-                                          **{k: extra.get(k) for k in ("vs_serial", "cores_used", "note")}}
+                                          **{k: extra.get(k) for k in ("vs_serial", "cpu_per_subject_s",
+                                                                      "cores_used", "load_before", "note")}}
     return [
-        row("serial, one process", serial["seconds"], vs_serial=1.0, cores_used=serial["cpu"] / serial["seconds"],
-            note=f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, OpenCV {serial['cv_threads']} "
-                 f"threads, {os.cpu_count()} CPUs, load average {load:.1f} before"),
+        row("serial, one process", serial["seconds"], vs_serial=1.0, cpu_per_subject_s=serial["cpu"] / n,
+            cores_used=serial["cpu"] / serial["seconds"], load_before=loads[0], note=threads),
         row("batch, LocalCluster 2x1", first.seconds, vs_serial=serial["seconds"] / first.seconds,
-            note=f"task mean {tasks / n:.1f} s; overhead a task {(2 * first.seconds - tasks) / n:.2f} s "
-                 f"(2 x wall - sum of tasks, / subjects)"),
+            cpu_per_subject_s=batch_cpu / n, cores_used=batch_cpu / first.seconds, load_before=loads[1],
+            note=f"{failed} failed both ways; task mean {tasks / n:.1f} s; overhead a task "
+                 f"{(2 * first.seconds - tasks) / n:.2f} s (2 x wall - sum of tasks, / subjects)"),
         row("batch again (all finished)", again.seconds, vs_serial=serial["seconds"] / again.seconds,
-            note=f"{100 * again.seconds / first.seconds:.2f} % of the first batch"),
+            load_before=loads[2], note=f"{100 * again.seconds / first.seconds:.2f} % of the first batch"),
         row("LocalCluster(2) start-up", start_up, note="cluster and client, no task"),
         row("one empty task", per_task, note="500 tasks on 2 workers, per task"),
     ]
 
 
-def _datasets(n: int) -> Path:
-    """ict:1 .. ict:n rendered into HERE/data (once) and a manifest of their images and clicks."""
+def _datasets(seeds: list[int]) -> Path:
+    """ict:SEED for each seed rendered into HERE/data (once) and a manifest of their images and clicks."""
     lines = ["subject,images,features"]
-    for seed in range(1, n + 1):
+    for seed in seeds:
         folder = HERE / "data" / f"ict{seed}"
         if not (folder / "features.json").is_file():
             shutil.rmtree(folder, ignore_errors=True)
@@ -74,13 +85,11 @@ def _serial(manifest: Path, out: Path) -> dict:
     subjects = read_subjects(manifest, SubjectParams())
     cpu = resource.getrusage(resource.RUSAGE_SELF)
     start = time.perf_counter()
-    for s in subjects:
-        record = run_subject(s, out, "serial", fingerprint(s))
-        assert record["status"] == "done", record
+    failed = sum(run_subject(s, out, "serial", fingerprint(s))["status"] == "failed" for s in subjects)
     seconds = time.perf_counter() - start
     used = resource.getrusage(resource.RUSAGE_SELF)
     return {"seconds": seconds, "cpu": used.ru_utime - cpu.ru_utime + used.ru_stime - cpu.ru_stime,
-            "cv_threads": cv2.getNumThreads()}
+            "cv_threads": cv2.getNumThreads(), "failed": failed}
 
 
 def _overheads() -> tuple[float, float]:

@@ -15,7 +15,7 @@ from ..io import jsonable, read_image, write_json, write_text
 COLUMNS = ("subject", "status", "stage", "error", "seconds", "seconds_features", "seconds_calibration",
            "seconds_deformation", "seconds_texture", "seconds_outputs", "seconds_evaluation", "s2_points",
            "focal_px", "reprojection_rmse_px", "face_rms", "table1_eyes", "table1_mouth", "table1_cheeks",
-           "attempts", "worker", "peak_rss_mib", "run")
+           "attempts", "worker", "cpu_seconds", "peak_rss_mib", "run")
 
 
 def write_summary(out: Path, records: list[dict], info: dict, protect=()) -> dict[str, Path]:

@@ -4,7 +4,8 @@
 The task reads the photographs itself (only paths travel through the scheduler), never
 raises for the subject's own failure (bad input, a stage that gives up: the record says
 at which stage, in one line), and reports what the worker process used: its peak
-resident memory (getrusage: the process's peak so far, earlier tasks included) and how
+resident memory (getrusage: the process's peak so far, earlier tasks included), its CPU
+seconds during the task (other tasks of a multi-threaded worker included) and how
 many times the subject was started in this run (a worker lost mid-task makes Dask start
 it again elsewhere). Each pipeline progress line is sent to the client as a Dask event.
 """
@@ -34,7 +35,7 @@ def run_subject(subject: Subject, out: str | Path, run_id: str, subject_fingerpr
         import cv2
         cv2.setNumThreads(threads)
     folder = Path(out) / subject.id
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), _cpu_seconds()
     progress = _Progress(subject.id)
     record = {"subject": subject.id, "status": "failed", "run": run_id, "fingerprint": subject_fingerprint,
               "worker": f"{socket.gethostname()}:{os.getpid()}", "attempts": _mark_attempt(folder, run_id)}
@@ -43,7 +44,7 @@ def run_subject(subject: Subject, out: str | Path, run_id: str, subject_fingerpr
         record["status"] = "done"
     except Exception as error:  # the subject's failure is its record, never the batch's
         record.update(stage=progress.stage, error=one_line(error))
-    record["seconds"] = time.perf_counter() - start
+    record["seconds"], record["cpu_seconds"] = time.perf_counter() - start, _cpu_seconds() - cpu
     record["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     write_record(folder, record, subject.inputs())
     return record
@@ -88,6 +89,12 @@ def _evaluate(subject: Subject, result, out: Path, protect):
     scan, truth = read_mesh(subject.scan), read_landmarks(subject.landmarks)
     evaluation = evaluate(result.mesh, result.landmarks, scan, truth.points, truth.head_height)
     return evaluation, write_evaluation(evaluation, result.mesh, scan, truth.points, out, protect)
+
+
+def _cpu_seconds() -> float:
+    """User + system CPU seconds of this process so far (all its threads)."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
 
 
 def _mark_attempt(folder: Path, run_id: str) -> int:
