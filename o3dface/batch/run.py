@@ -145,6 +145,7 @@ def _outcome(record: dict) -> str:
 @contextlib.contextmanager
 def _client(params: BatchParams, say):
     """A Dask client: of the scheduler at `params.scheduler`, or of a new LocalCluster."""
+    import dask
     from distributed import Client, LocalCluster
     if params.scheduler is not None:
         try:
@@ -159,9 +160,14 @@ def _client(params: BatchParams, say):
                                                 f"{params.connect_timeout_s:g} s") from None
             yield client
         return
-    with LocalCluster(n_workers=params.local_workers(), threads_per_worker=params.threads_per_worker,
-                      processes=True, memory_limit=params.memory_limit, dashboard_address=":0",
-                      env={name: "1" for name in THREAD_VARIABLES}) as cluster, Client(cluster) as client:
+    # Dask's nanny gives its workers MALLOC_TRIM_THRESHOLD_=65536; glibc then stops adapting
+    # its mmap threshold and maps and unmaps the pipeline's large numpy temporaries each time:
+    # 1.57 M page faults a subject instead of 35 k, 7.7 s of system time instead of 0.6 s,
+    # +44 % wall time (measured on ict:2, 768x768). The workers keep glibc's default.
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}), \
+            LocalCluster(n_workers=params.local_workers(), threads_per_worker=params.threads_per_worker,
+                         processes=True, memory_limit=params.memory_limit, dashboard_address=":0",
+                         env={name: "1" for name in THREAD_VARIABLES}) as cluster, Client(cluster) as client:
         yield client
 
 
