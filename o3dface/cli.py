@@ -110,30 +110,56 @@ def add_reconstruct(commands) -> None:
     p.add_argument("--generic", default="dense", help="generic head: coarse, dense or a mesh path (default: dense)")
     p.add_argument("--out", required=True, type=Path, help="output folder (not inside DIR)")
     p.add_argument("--resume", action="store_true", help="reuse the stages a previous run into --out finished")
+    add_focal_options(p)
     p.set_defaults(run=run_reconstruct)
+
+
+def add_focal_options(p) -> None:
+    """Where the focal length comes from when the views may not pin it down."""
+    g = p.add_argument_group("focal length", "default: self-calibration, and a sweep over fields of view "
+                                             "when it finds no camera")
+    known = g.add_mutually_exclusive_group()
+    known.add_argument("--focal", type=float, metavar="PX", help="the focal length in pixels, known (held)")
+    known.add_argument("--fov", type=float, metavar="DEG", help="the horizontal field of view, known (held)")
+    g.add_argument("--no-sweep", action="store_true", help="refuse instead of sweeping the field of view")
+
+
+def calibration_params(args, calibration):
+    """`calibration` (CalibrationParams) with the focal options of `args`."""
+    from dataclasses import replace
+    if args.focal is not None and not args.focal > 0:
+        raise InputError("--focal", f"must be a positive number of pixels, got {args.focal:g}")
+    if args.fov is not None and not 5 <= args.fov <= 150:
+        raise InputError("--fov", f"must be between 5 and 150 degrees, got {args.fov:g}")
+    return replace(calibration, focal_px=args.focal, fov_deg=args.fov, focal_sweep=not args.no_sweep)
 
 
 def run_reconstruct(args) -> int:
     features = args.features or args.dir / "features.json"
     if args.features is None and not features.is_file():
         features = None
-    written = _reconstruct(args.dir, features, args.generic, args.out, args.resume)
+    from dataclasses import replace
+    from .pipeline import ReconstructParams
+    defaults = ReconstructParams()
+    params = replace(defaults, calibration=calibration_params(args, defaults.calibration))
+    written = _reconstruct(args.dir, features, args.generic, args.out, args.resume, params)
     for path in written.values():
         print(f"wrote {path}")
     return 0
 
 
-def _reconstruct(folder: Path, features: Path | None, generic: str, out: Path, resume: bool) -> dict:
+def _reconstruct(folder: Path, features: Path | None, generic: str, out: Path, resume: bool, params=None) -> dict:
     """Reconstruct from `folder`'s photos and `features` (None: the landmarks are detected;
     a file lacking labels is completed with detected ones; `landmarks.supply`)."""
     from .io import refuse_overwrite
     from .landmarks.supply import s1_for_photos
-    from .pipeline import load_images, reconstruct, write_outputs
+    from .pipeline import ReconstructParams, load_images, reconstruct, write_outputs
     protect = (folder,) if features is None else (folder, features)
     refuse_overwrite(out, protect)
     images = folder / "images" if (folder / "images").is_dir() else folder
     clicks, photos = s1_for_photos(load_images(images), features, folder, say)
-    result = reconstruct(photos, clicks, generic, cache_dir=out / ".stages", resume=resume, progress=say)
+    result = reconstruct(photos, clicks, generic, params=params or ReconstructParams(), cache_dir=out / ".stages",
+                         resume=resume, progress=say)
     return write_outputs(result, out, protect)
 
 
@@ -151,6 +177,7 @@ def add_calibrate(commands) -> None:
     p.add_argument("--free-principal-point", action="store_true",
                    help="estimate the principal point too (default: held at the image centre) and report "
                         "how well it is determined")
+    add_focal_options(p)
     p.set_defaults(run=run_calibrate, out_is_file=True)
 
 
@@ -161,6 +188,7 @@ def run_calibrate(args) -> int:
     from dataclasses import replace
     from .pipeline import ReconstructParams, calibrated_cameras, load_images
     params = ReconstructParams()
+    params = replace(params, calibration=calibration_params(args, params.calibration))
     if args.free_principal_point:
         bundle = replace(params.calibration.bundle, free_principal_point=True)
         params = replace(params, calibration=replace(params.calibration, bundle=bundle))
@@ -189,7 +217,7 @@ def run_calibrate(args) -> int:
     write_cameras(args.out, cameras, protect)
     points = calibration.points[np.isfinite(calibration.points).all(axis=1)]
     write_point_cloud(args.out.with_name("points.ply"), points, protect=protect)
-    print(f"K f = {cameras.K[0, 0]:.2f} px (std {std[0]:.1f}), principal point ({cameras.K[0, 2]:.1f}, "
+    print(f"K f = {cameras.K[0, 0]:.2f} px (from the {calibration.report.focal_source}; std {std[0]:.1f}), principal point ({cameras.K[0, 2]:.1f}, "
           f"{cameras.K[1, 2]:.1f}) (std {std[1]:.1f}, {std[2]:.1f}; nan: held), {len(cameras.views)} views, "
           f"{len(points)} points, reprojection RMSE {calibration.rmse:.3f} px")
     print(f"wrote {args.out} and {args.out.with_name('points.ply')}")

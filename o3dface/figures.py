@@ -50,26 +50,6 @@ def heat_map(mesh: o3d.geometry.TriangleMesh, errors: np.ndarray, vmax: float, c
     return write_image(path, np.vstack([row, bar]), protect)
 
 
-def contact_sheet(images: list[np.ndarray], path: Path, tile: int = 256, columns: int | None = None,
-                  captions: list[str] | None = None, protect=()) -> Path:
-    """Images (each (h, w, 3), uint8 or float in [0, 1]) side by side in rows of `columns`
-    (default: all in one row), each fitted into a `tile`-pixel square, optionally captioned."""
-    columns = columns or len(images)
-    tiles = []
-    for k, image in enumerate(images):
-        image = np.asarray(image, np.float32) / (255.0 if np.asarray(image).dtype == np.uint8 else 1.0)
-        h, w = image.shape[:2]
-        scale = tile / max(h, w)
-        fitted = cv2.resize(image, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
-        square = np.ones((tile, tile, 3), np.float32)
-        y, x = (tile - fitted.shape[0]) // 2, (tile - fitted.shape[1]) // 2
-        square[y:y + fitted.shape[0], x:x + fitted.shape[1]] = fitted
-        tiles.append(_label(square, captions[k]) if captions else square)
-    tiles += [np.ones_like(tiles[0])] * (-len(tiles) % columns)
-    rows = [np.hstack(tiles[i:i + columns]) for i in range(0, len(tiles), columns)]
-    return write_image(path, np.vstack(rows), protect)
-
-
 def histogram(values: np.ndarray, path: Path, label: str, bins: int = 40, size=(720, 400), protect=()) -> Path:
     """A histogram of `values` (n,) with its axis labelled `label`, written as PNG."""
     w, h = size
@@ -93,11 +73,12 @@ def histogram(values: np.ndarray, path: Path, label: str, bins: int = 40, size=(
 
 
 def tile_sheet(tiles: list[np.ndarray], labels: list[str], path: Path, tile: int = 192, protect=(),
-               max_side: int = 8192) -> Path:
+               max_side: int = 8192, columns: int | None = None) -> Path:
     """Images (each (h, w, 3), uint8 or float in [0, 1]) scaled to `tile` pixels square,
-    each labelled, in a near-square grid on white (tiles shrink so that no side passes
-    `max_side`: 10,000 heads still make one readable-size sheet); written as PNG."""
-    columns = int(np.ceil(np.sqrt(len(tiles))))
+    each labelled, in rows of `columns` (default: a near-square grid) on white (tiles
+    shrink so that no side passes `max_side`: 10,000 heads still make one readable-size
+    sheet); written as PNG."""
+    columns = columns or int(np.ceil(np.sqrt(len(tiles))))
     rows = int(np.ceil(len(tiles) / columns))
     tile = max(16, min(tile, max_side // columns))
     sheet = np.ones((rows * tile, columns * tile, 3))

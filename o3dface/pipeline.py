@@ -92,7 +92,8 @@ def reconstruct(images, features, generic: str | None = None, *,
                  _describe_tracks)
     calibration = run("calibration", (params.calibration,),
                       lambda: calibrate(tracks.observations(), _size(photos), params=params.calibration),
-                      lambda c: f"K f={c.K[0, 0]:.1f} px, RMSE {c.rmse:.2f} px, {c.report.n_points} points")
+                      lambda c: f"K f={c.K[0, 0]:.1f} px (from the {c.report.focal_source}), RMSE {c.rmse:.2f} px, "
+                                f"{c.report.n_points} points")
     cameras = calibrated_cameras(calibration, tracks.views, _size(photos))
     s1, s2, sightings = _points(calibration, tracks, params.max_point_error_px)
     deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px),
@@ -156,7 +157,11 @@ def _size(photos: dict[str, np.ndarray]) -> tuple[int, int]:
 
 def calibrated_cameras(calibration, views: list[str], size) -> Cameras:
     """A `Calibration` as the Cameras of cameras.json, views named `views` (index order)."""
-    extra = {"method": "self-calibration (absolute dual quadric, zero skew, unit aspect) + bundle adjustment",
+    source = calibration.report.focal_source
+    method = {"self-calibration": "self-calibration (absolute dual quadric, zero skew, unit aspect)",
+              "sweep": "focal length swept over fields of view (the views do not pin it down)"}.get(
+        source, f"focal length given ({source})")
+    extra = {"method": f"{method} + bundle adjustment", "focal_source": source,
              "reprojection_rmse_px": float(calibration.rmse)}
     return Cameras(size, calibration.K, {v: View(calibration.R[i], calibration.t[i]) for i, v in enumerate(views)}, extra)
 

@@ -12,7 +12,7 @@ import tempfile
 from pathlib import Path
 
 from o3dface.capture.conditions import PRESETS
-from o3dface.figures import contact_sheet
+from o3dface.figures import tile_sheet
 from o3dface.io import read_image
 from o3dface.synth import SynthParams, load_subject, make_dataset
 
@@ -35,8 +35,7 @@ def main() -> None:
             record = json.loads((folder / "synth.json").read_text())
             names = sorted(record["views"], key=lambda n: record["views"][n]["turn_index"])
             images = [read_image(folder / "images" / n) for n in names]
-            path = contact_sheet(images, args.out / f"capture_{name}.png", tile=200, columns=min(len(names), 9),
-                                 captions=names)
+            path = tile_sheet(images, names, args.out / f"capture_{name}.png", tile=200, columns=min(len(names), 9))
         print(f"wrote {path}")
 
 

@@ -109,6 +109,9 @@ def test_summary_files_hold_every_subject(first_run):
     assert sheet[192:, 192:].min() == 255 and np.all(sheet[220:370, 10:180] == 128)  # empty cell; broken is grey
     assert sheet[:192, :192].std() > 10  # a's head
     assert f"wrote {out / 'summary.csv'}" in run.stdout
+    page = (out / "report.html").read_text()
+    assert all(f'href="{name}/report.html"' in page for name in ("a", "b", "broken"))
+    assert (out / "a" / "report.html").is_file()
 
 
 def test_second_run_skips_finished_subjects_and_redoes_changed_ones(first_run, cluster, tmp_path):

@@ -127,3 +127,33 @@ def test_a_point_no_sighting_reaches_is_left_out_not_a_crash():
     result = bundle_adjust(K, R, t, unseen, obs, 4, frame.scale)
     assert np.isnan(result.points[-1]).all() and np.isfinite(result.points[:-1]).all()
     assert result.rmse < 0.5
+
+
+def test_a_known_focal_length_is_held_and_named():
+    scene = make_scene(SceneParams(noise_px=0.3), seed=3)
+    given = 1.03 * scene.K[0, 0]
+    calib = calibrate(scene.observations, scene.image_size, params=CalibrationParams(focal_px=given, focal_source="exif"))
+    assert calib.K[0, 0] == pytest.approx(given, rel=1e-9)
+    assert calib.report.focal_source == "exif" and np.isnan(calib.report.intrinsic_std_px[0])
+    fov = 2 * np.degrees(np.arctan(scene.image_size[0] / 2 / scene.K[0, 0]))
+    by_fov = calibrate(scene.observations, scene.image_size, params=CalibrationParams(fov_deg=fov))
+    assert by_fov.K[0, 0] == pytest.approx(scene.K[0, 0], rel=1e-9)
+    assert rotation_error_deg(by_fov.R, scene.R) < 0.2
+
+
+def test_where_self_calibration_finds_no_camera_a_sweep_finds_the_focal():
+    """A self-calibration that can find no camera (its smallest plausible focal length set
+    above every real one): the sweep over fields of view, scored by the held bundle
+    adjustment, lands within its 1° step of the true field of view; refused without it."""
+    from o3dface.calib.selfcalib import SelfCalibParams
+    from o3dface.errors import DegenerateInputError
+    scene = make_scene(SceneParams(noise_px=0.3), seed=5)
+    blind = SelfCalibParams(min_focal=1e3)
+    calib = calibrate(scene.observations, scene.image_size, params=CalibrationParams(selfcalib=blind))
+    assert calib.report.focal_source == "sweep"
+    true_fov = 2 * np.degrees(np.arctan(scene.image_size[0] / 2 / scene.K[0, 0]))
+    found_fov = 2 * np.degrees(np.arctan(scene.image_size[0] / 2 / calib.K[0, 0]))
+    assert abs(found_fov - true_fov) <= 0.5 + 1e-9
+    assert rotation_error_deg(calib.R, scene.R) < 0.5
+    with pytest.raises(DegenerateInputError, match="no real camera"):
+        calibrate(scene.observations, scene.image_size, params=CalibrationParams(selfcalib=blind, focal_sweep=False))

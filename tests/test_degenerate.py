@@ -43,14 +43,32 @@ def test_collinear_points_are_refused():
         calibrate(obs, (640, 640))
 
 
-def test_a_focal_length_the_views_do_not_pin_down_is_refused(capsys, tmp_path, sample):
-    """7 small views over ±30°: the self-calibration finds the focal length (0.2 % off), but
-    the bundle adjustment slides 47 % along the focal-depth valley; the two must agree."""
+def test_seven_small_views_over_thirty_degrees_calibrate(capsys, tmp_path, sample):
+    """7 views of 512² over ±30°: once refused (the bundle adjustment slid 47 % along the
+    focal-depth valley); tracked on contrast-normalised images and adjusted over every
+    track, the focal length is now found within 3 %."""
+    from o3dface.io import read_cameras
     make_dataset(sample, tmp_path / "ds", SynthParams(views=7, yaw_deg=30, noise_px=0.5, size=(512, 512), seed=1))
-    assert main(["calibrate", str(tmp_path / "ds"), "--out", str(tmp_path / "out" / "cameras.json")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert "moved the focal length" in err and "\n" not in err
-    assert not (tmp_path / "out").exists()
+    assert main(["calibrate", str(tmp_path / "ds"), "--out", str(tmp_path / "out" / "cameras.json")]) == 0
+    cameras, truth = (read_cameras(p / "cameras.json") for p in (tmp_path / "out", tmp_path / "ds"))
+    assert cameras.K[0, 0] == pytest.approx(truth.K[0, 0], rel=0.03)
+    assert cameras.extra["focal_source"] == "self-calibration"
+
+
+def test_a_focal_length_the_bundle_adjustment_moves_is_refused_or_swept():
+    """The self-calibration and the bundle adjustment must agree on the focal length; when
+    they do not (here: a tolerance no adjustment meets), the calibration is refused, or,
+    with the sweep, the focal length comes from the fields of view the views fit best."""
+    from o3dface.calib import CalibrationParams, calibrate
+    from o3dface.calib.simulate import SceneParams, make_scene
+    from o3dface.errors import DegenerateInputError
+    scene = make_scene(SceneParams(noise_px=0.3), seed=2)
+    strict = CalibrationParams(max_focal_move=1e-9, focal_sweep=False)
+    with pytest.raises(DegenerateInputError, match="moved the focal length"):
+        calibrate(scene.observations, scene.image_size, params=strict)
+    swept = calibrate(scene.observations, scene.image_size, params=CalibrationParams(max_focal_move=1e-9))
+    assert swept.report.focal_source == "sweep"
+    assert swept.K[0, 0] == pytest.approx(scene.K[0, 0], rel=0.03)
 
 
 def test_a_view_that_too_few_points_reach_is_refused_not_a_linalg_traceback():

@@ -30,9 +30,22 @@ def write_summary(out: Path, records: list[dict], info: dict, protect=()) -> dic
     doc = {"batch": {**info, **counts, "worker_peak_rss_mib": peaks}, "subjects": records}
     written = {"csv": write_text(out / "summary.csv", summary_csv(records), protect),
                "json": write_json(out / "summary.json", jsonable(doc), protect),
-               "contact_sheet": contact_sheet(out, records, out / "contact_sheet.png", protect=protect)}
-    # OUT/report.html (DESIGN.md) is written here too, from `doc` and the subjects' folders.
+               "contact_sheet": contact_sheet(out, records, out / "contact_sheet.png", protect=protect),
+               "report": batch_report(out, records, protect)}
     return written
+
+
+def batch_report(out: Path, records: list[dict], protect=()) -> Path:
+    """OUT/report.html: a row per subject, its front snapshot linking to its own report."""
+    from ..report.html import BatchRow, write_batch_report
+    figures = ("status", "s2_points", "focal_px", "reprojection_rmse_px", "face_rms", "seconds")
+    rows = []
+    for r in records:
+        snapshot = Path(out) / r["subject"] / "snapshots" / "textured.png"
+        thumbnail = read_image(snapshot) if snapshot.is_file() else np.full((64, 64, 3), 128, np.uint8)
+        rows.append(BatchRow(r["subject"], f"{r['subject']}/report.html", thumbnail[:, :thumbnail.shape[0]],
+                             {k: r.get(k) for k in figures if r.get(k) is not None}))
+    return write_batch_report(Path(out) / "report.html", rows, protect=protect)
 
 
 def summary_csv(records: list[dict]) -> str:

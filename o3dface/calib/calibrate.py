@@ -48,8 +48,9 @@ class CalibrationParams:
     that solution: the tilt of the cameras against their arc is a weak direction that the
     first tracks alone leave loose as the views grow (the sample at 17 views: 0.46° off
     with 1,500 of 6,100 tracks, 0.13° after the adjustment over all).
-    Where the focal length comes from: `focal_px` (pixels) known — from the user or a
-    photo's EXIF, named by `focal_source` — and held; else the self-calibration; and
+    Where the focal length comes from: `focal_px` (pixels), or `fov_deg` (the horizontal
+    field of view), known — from the user or a photo's EXIF, named by `focal_source` —
+    and held; else the self-calibration; and
     when that finds no camera or the bundle adjustment refuses its focal length, with
     `focal_sweep`, the horizontal field of view over `sweep_fov_deg` (5° steps, then 1°
     about the best) scored by the reprojection RMSE of a bundle adjustment holding it."""
@@ -65,6 +66,7 @@ class CalibrationParams:
     max_tracks: int = 1500
     refine_all: bool = True
     focal_px: float | None = None
+    fov_deg: float | None = None
     focal_source: str = "user"
     focal_sweep: bool = True
     sweep_fov_deg: tuple[float, float] = (20.0, 75.0)
@@ -138,9 +140,11 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
     reference = projective.reference_pair[0]
     inliers = projective.inliers.copy()
     seen = obs.select(projective.inliers)
-    if params.focal_px is not None:
+    known = params.focal_px or (None if params.fov_deg is None else
+                                image_size[0] / 2 / np.tan(np.radians(params.fov_deg) / 2))
+    if known is not None:
         metric, source = upgrade_for_focal(projective.P, projective.X, seen, reference,
-                                           params.focal_px / frame.scale, params.selfcalib), params.focal_source
+                                           known / frame.scale, params.selfcalib), params.focal_source
     else:
         try:
             metric, source = self_calibrate(projective.P, projective.X, seen, reference, params.selfcalib), "self-calibration"
