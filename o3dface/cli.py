@@ -116,12 +116,12 @@ def add_reconstruct(commands) -> None:
 
 def add_focal_options(p) -> None:
     """Where the focal length comes from when the views may not pin it down."""
-    g = p.add_argument_group("focal length", "default: self-calibration, and a sweep over fields of view "
-                                             "when it finds no camera")
+    g = p.add_argument_group("focal length", "default: self-calibration")
     known = g.add_mutually_exclusive_group()
     known.add_argument("--focal", type=float, metavar="PX", help="the focal length in pixels, known (held)")
     known.add_argument("--fov", type=float, metavar="DEG", help="the horizontal field of view, known (held)")
-    g.add_argument("--no-sweep", action="store_true", help="refuse instead of sweeping the field of view")
+    g.add_argument("--sweep", action="store_true", help="where self-calibration finds no camera, sweep the field "
+                                                         "of view, scored by the bundle adjustment (less reliable)")
 
 
 def calibration_params(args, calibration):
@@ -131,7 +131,7 @@ def calibration_params(args, calibration):
         raise InputError("--focal", f"must be a positive number of pixels, got {args.focal:g}")
     if args.fov is not None and not 5 <= args.fov <= 150:
         raise InputError("--fov", f"must be between 5 and 150 degrees, got {args.fov:g}")
-    return replace(calibration, focal_px=args.focal, fov_deg=args.fov, focal_sweep=not args.no_sweep)
+    return replace(calibration, focal_px=args.focal, fov_deg=args.fov, focal_sweep=args.sweep)
 
 
 def run_reconstruct(args) -> int:

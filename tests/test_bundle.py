@@ -149,7 +149,7 @@ def test_where_self_calibration_finds_no_camera_a_sweep_finds_the_focal():
     from o3dface.errors import DegenerateInputError
     scene = make_scene(SceneParams(noise_px=0.3), seed=5)
     blind = SelfCalibParams(min_focal=1e3)
-    calib = calibrate(scene.observations, scene.image_size, params=CalibrationParams(selfcalib=blind))
+    calib = calibrate(scene.observations, scene.image_size, params=CalibrationParams(selfcalib=blind, focal_sweep=True))
     assert calib.report.focal_source == "sweep"
     true_fov = 2 * np.degrees(np.arctan(scene.image_size[0] / 2 / scene.K[0, 0]))
     found_fov = 2 * np.degrees(np.arctan(scene.image_size[0] / 2 / calib.K[0, 0]))

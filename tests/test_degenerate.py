@@ -66,7 +66,7 @@ def test_a_focal_length_the_bundle_adjustment_moves_is_refused_or_swept():
     strict = CalibrationParams(max_focal_move=1e-9, focal_sweep=False)
     with pytest.raises(DegenerateInputError, match="moved the focal length"):
         calibrate(scene.observations, scene.image_size, params=strict)
-    swept = calibrate(scene.observations, scene.image_size, params=CalibrationParams(max_focal_move=1e-9))
+    swept = calibrate(scene.observations, scene.image_size, params=CalibrationParams(max_focal_move=1e-9, focal_sweep=True))
     assert swept.report.focal_source == "sweep"
     assert swept.K[0, 0] == pytest.approx(scene.K[0, 0], rel=0.03)
 

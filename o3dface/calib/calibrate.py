@@ -53,7 +53,10 @@ class CalibrationParams:
     and held; else the self-calibration; and
     when that finds no camera or the bundle adjustment refuses its focal length, with
     `focal_sweep`, the horizontal field of view over `sweep_fov_deg` (5° steps, then 1°
-    about the best) scored by the reprojection RMSE of a bundle adjustment holding it."""
+    about the best) scored by the reprojection RMSE of a bundle adjustment holding it.
+    The sweep is off by default: where the views leave the focal length loose, the RMSE
+    is nearly flat along it too (measured on photo-like captures of the sample: 42-45 %
+    off at 0.4 px RMSE), so a known focal length is the better remedy."""
     projective: ProjectiveParams = ProjectiveParams()
     selfcalib: SelfCalibParams = SelfCalibParams()
     bundle: BundleParams = BundleParams()
@@ -68,7 +71,7 @@ class CalibrationParams:
     focal_px: float | None = None
     fov_deg: float | None = None
     focal_source: str = "user"
-    focal_sweep: bool = True
+    focal_sweep: bool = False
     sweep_fov_deg: tuple[float, float] = (20.0, 75.0)
     outlier_sigmas: float = 4.0
     min_outlier_px: float = 0.5

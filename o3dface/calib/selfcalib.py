@@ -73,7 +73,8 @@ def self_calibrate(P: np.ndarray, X: np.ndarray, obs: Observations, reference: i
     if best is None:
         raise DegenerateInputError("observations", "self-calibration found no real camera: no "
                                    "absolute dual quadric puts the points in front of the views "
-                                   "(too little rotation, too much noise, or a critical motion)")
+                                   "(too little rotation, too much noise, or a critical motion); "
+                                   "give the lens with --focal PX or --fov DEG, or try --sweep")
     Q, K, residual, H, R, t, points = best
     R, t, points = to_reference_frame(R, t, points, reference)
     return SelfCalibration(K, R, t, points, Q, H, singular_values, residual)
