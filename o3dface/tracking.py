@@ -53,12 +53,7 @@ class TrackingParams:
     changes from view to view and is smooth, skin texture is fine. Measured on the sample
     (9 views, 1024²), against CLAHE: 5,530 tracks of 4.3 views on plain renders (CLAHE:
     3,520 of 4.0) and 5,290 of 3.8 under a room light (CLAHE: 1,300 of 2.6, the Harris
-    threshold set by highlights and the skin's texture weak in the shade). Before that the
-    images are smoothed by a Gaussian of `denoise_px`: under the photo preset's sensor
-    noise and JPEG (whose fine-scale noise JPEG removes, so no noise estimate sees it),
-    the sample gives 4,250 tracks, none 2 px off the true cameras' projection, against
-    2,350 with 1.2 % of them 5 px off; on plain renders 5,300 tracks of 4.6 views, 0.06 px
-    off (median), against 5,530 of 4.3 views, 0.04 px off."""
+    threshold set by highlights and the skin's texture weak in the shade)."""
     max_corners: int = 4000
     quality: float = 1e-4
     min_distance_px: float = 4.0
@@ -79,13 +74,12 @@ class TrackingParams:
     max_refine_px: float = 2.0
     refine_iterations: int = 5
     contrast_px: float = 8.0
-    denoise_px: float = 1.0
 
     def check(self) -> None:
         if (self.max_corners < 1 or self.window_px < 5 or self.levels < 0 or self.patch_px < 3
                 or self.neighbours < 2 or self.refine_neighbours < 3 or self.refine_iterations < 1 or min(
                     self.max_back_px, self.band_px, self.min_distance_px, self.weight_sigma, self.max_refine_px,
-                    self.contrast_px, self.denoise_px) <= 0):
+                    self.contrast_px) <= 0):
             raise InputError("TrackingParams", "max_corners >= 1, window_px >= 5, levels >= 0, "
                                                "patch_px >= 3, neighbours >= 2, refine_neighbours >= 3, "
                                                "refine_iterations >= 1 and positive distances are required")
@@ -114,8 +108,7 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
     from the middle outwards: each seeds the corners not already near a track's sighting
     there and follows them towards both ends of the turn."""
     params.check()
-    smoothed = [cv2.GaussianBlur(np.asarray(g, np.float32), (0, 0), params.denoise_px * scale) for g in grey]
-    images = normalised_contrast(smoothed, params.contrast_px * scale)
+    images = normalised_contrast(grey, params.contrast_px * scale)
     masks = [face_mask(g.shape, xy, params.margin) for g, xy in zip(grey, s1_xy)]
     n = len(images)
     positions, seeds, strength = np.full((0, n, 2), np.nan), np.zeros(0, np.int64), np.zeros(0)
