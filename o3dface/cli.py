@@ -217,8 +217,8 @@ def run_calibrate(args) -> int:
     write_cameras(args.out, cameras, protect)
     points = calibration.points[np.isfinite(calibration.points).all(axis=1)]
     write_point_cloud(args.out.with_name("points.ply"), points, protect=protect)
-    print(f"K f = {cameras.K[0, 0]:.2f} px (from the {calibration.report.focal_source}; std {std[0]:.1f}), principal point ({cameras.K[0, 2]:.1f}, "
-          f"{cameras.K[1, 2]:.1f}) (std {std[1]:.1f}, {std[2]:.1f}; nan: held), {len(cameras.views)} views, "
+    print(f"K f = {cameras.K[0, 0]:.2f} px (from the {calibration.report.focal_source}; std {std[0]:.1f}), "
+          f"principal point ({cameras.K[0, 2]:.1f}, {cameras.K[1, 2]:.1f}) (std {std[1]:.1f}, {std[2]:.1f}; nan: held), {len(cameras.views)} views, "
           f"{len(points)} points, reprojection RMSE {calibration.rmse:.3f} px")
     print(f"wrote {args.out} and {args.out.with_name('points.ply')}")
     return 0
