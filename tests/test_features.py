@@ -191,3 +191,25 @@ def test_a_click_in_a_missing_view_is_an_input_error():
 
 def test_a_point_set_with_no_fundamental_matrix_gives_none_not_an_opencv_error():
     assert fundamental_magsac(np.zeros((10, 2)), np.zeros((10, 2)), 1.0) is None
+
+
+def test_contrast_normalisation_removes_smooth_shading_and_keeps_texture():
+    """Skin-like texture (3 % contrast) under a light that falls off across the face: after
+    normalisation the lit and the unlit image agree, though the shading halves the signal."""
+    from o3dface.tracking import normalised_contrast
+    rng = np.random.default_rng(0)
+    texture = 150 * (1 + 0.03 * cv2.GaussianBlur(rng.standard_normal((256, 256)).astype(np.float32), (0, 0), 1.5) / 0.19)
+    shading = np.linspace(1.0, 0.5, 256, dtype=np.float32)[None, :]
+    flat, lit = normalised_contrast([texture, texture * shading], 8.0)
+    inner = np.s_[20:-20, 20:-20]
+    assert np.corrcoef(flat[inner].ravel(), lit[inner].ravel())[0, 1] > 0.97
+    assert flat[inner].std() > 20  # the texture is there, at a usable contrast
+
+
+@pytest.mark.parametrize("sigma", [0.0, 1.5, 4.0])
+def test_noise_level_reads_the_added_noise(sigma):
+    from o3dface.tracking import noise_level
+    rng = np.random.default_rng(1)
+    y, x = np.mgrid[0:300, 0:300]
+    smooth = (100 + 60 * np.sin(x / 40.0) * np.cos(y / 55.0)).astype(np.float32)
+    assert noise_level(smooth + rng.normal(0, sigma, smooth.shape)) == pytest.approx(sigma, abs=0.1 + 0.05 * sigma)
