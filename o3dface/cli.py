@@ -305,7 +305,8 @@ def add_capture_options(p) -> None:
     g.add_argument("--motion-px", type=float, metavar="PX", help="horizontal motion smear of the head, pixels")
     g.add_argument("--exposure-stops", type=float, metavar="STOPS", help="per-view exposure drift std, stops")
     g.add_argument("--white-balance", type=float, metavar="STD", help="per-view white-balance drift std (log gain)")
-    g.add_argument("--distortion", type=_pair, metavar="K1,K2", help="radial lens distortion, written to cameras.json")
+    g.add_argument("--distortion", type=_pair, metavar="K1,K2", help="radial lens distortion, written to cameras.json (a negative k1 "
+                                                                 "after '=': --distortion=-0.1,0.02)")
     g.add_argument("--texture-scale", type=float, metavar="S", help="skin texture resolution factor (< 1: blurry)")
     g.add_argument("--expressions", type=lambda t: tuple(x for x in t.split(",") if x), metavar="LIST",
                    help=f"comma-separated, changing view to view: {', '.join(EXPRESSIONS)} (ICT subjects)")
