@@ -153,11 +153,11 @@ def _reconstruct(folder: Path, features: Path | None, generic: str, out: Path, r
     a file lacking labels is completed with detected ones; `landmarks.supply`)."""
     from .io import refuse_overwrite
     from .landmarks.supply import s1_for_photos
+    from .io import image_folder
     from .pipeline import ReconstructParams, load_images, reconstruct, write_outputs
     protect = (folder,) if features is None else (folder, features)
     refuse_overwrite(out, protect)
-    images = folder / "images" if (folder / "images").is_dir() else folder
-    clicks, photos = s1_for_photos(load_images(images), features, folder, say)
+    clicks, photos = s1_for_photos(load_images(image_folder(folder)), features, folder, say)
     result = reconstruct(photos, clicks, generic, params=params or ReconstructParams(), cache_dir=out / ".stages",
                          resume=resume, progress=say)
     return write_outputs(result, out, protect)
@@ -186,6 +186,7 @@ def run_calibrate(args) -> int:
     from .features import build_tracks
     from .io import jsonable, read_features, refuse_overwrite, write_cameras, write_point_cloud
     from dataclasses import replace
+    from .io import image_folder
     from .pipeline import ReconstructParams, calibrated_cameras, load_images
     params = ReconstructParams()
     params = replace(params, calibration=calibration_params(args, params.calibration))
@@ -195,7 +196,7 @@ def run_calibrate(args) -> int:
     features = args.features or args.dir / "features.json"
     protect = (args.dir, features)
     refuse_overwrite(args.out, protect)
-    images = args.dir / "images" if (args.dir / "images").is_dir() else args.dir
+    images = image_folder(args.dir)
     photos = load_images(images)
     size = next(iter(photos.values())).shape[1::-1]
     clicks = read_features(features, image_size=tuple(size), views=list(photos))
@@ -386,9 +387,10 @@ def run_landmarks(args) -> int:
     from .io import refuse_overwrite, write_features
     from .landmarks import check_s1
     from .landmarks.supply import detect_and_say
+    from .io import image_folder
     from .pipeline import load_images
     refuse_overwrite(args.out, (args.dir,))
-    features = detect_and_say(load_images(args.dir / "images" if (args.dir / "images").is_dir() else args.dir), say)
+    features = detect_and_say(load_images(image_folder(args.dir)), say)
     check_s1(features, args.dir)
     print(f"wrote {write_features(args.out, features, (args.dir,))}")
     return 0

@@ -220,6 +220,12 @@ def read_image(path: str | Path) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
+def image_folder(folder: str | Path) -> Path:
+    """Where a dataset's photographs are: `folder/images` when there is one, else `folder`."""
+    folder = Path(folder)
+    return folder / "images" if (folder / "images").is_dir() else folder
+
+
 def read_images(paths) -> dict[str, np.ndarray]:
     """Several images of one camera -> {file name: (h, w, 3) uint8}; all must share one size."""
     images = {Path(p).name: read_image(p) for p in paths}

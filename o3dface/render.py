@@ -74,6 +74,7 @@ def raycast(mesh: o3d.geometry.TriangleMesh, K: np.ndarray, R: np.ndarray, t: np
     w, h = params.size
     rays = camera_rays(K, R, t, params.size, distortion)
     hit = scene.cast_rays(rays)
+    directions = rays.numpy()[..., 3:]
     depth = hit["t_hit"].numpy().astype(np.float32)  # ray directions have unit camera z
     ids = hit["primitive_ids"].numpy().astype(np.int64)
     bary_uv = hit["primitive_uvs"].numpy()
@@ -83,7 +84,7 @@ def raycast(mesh: o3d.geometry.TriangleMesh, K: np.ndarray, R: np.ndarray, t: np
     tri = ids[seen]
     bary = np.column_stack([1.0 - bary_uv[seen].sum(1), bary_uv[seen]])  # (n, 3) weights of v0, v1, v2
     albedo = surface_colour(arrays, tri, bary)
-    world_dirs = rays.numpy()[seen][:, 3:]
+    world_dirs = directions[seen]
     normals = np.einsum("nk,nkd->nd", bary, arrays["vertex_normals"][arrays["triangles"][tri]])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
     normals *= np.sign(-np.sum(normals * world_dirs, axis=1))[:, None]  # two-sided: towards the camera
@@ -92,7 +93,7 @@ def raycast(mesh: o3d.geometry.TriangleMesh, K: np.ndarray, R: np.ndarray, t: np
     color[seen] = albedo
     normal_image = np.zeros((h, w, 3), np.float32)
     normal_image[seen] = normals @ np.asarray(R).T
-    return Rendering(color, depth, normal_image, (rays.numpy()[..., 3:] @ np.asarray(R).T).astype(np.float32))
+    return Rendering(color, depth, normal_image, (directions @ np.asarray(R).T).astype(np.float32))
 
 
 def camera_rays(K: np.ndarray, R: np.ndarray, t: np.ndarray, size: tuple[int, int],

@@ -135,7 +135,8 @@ def make_dataset(subject: Subject, out_dir: str | Path, params: SynthParams = Sy
     prepare_output_folder(out, names)
     subject = with_texture_scale(subject, capture.texture_scale)
     weights = _expressions(subject, capture, params.views, person_rng)
-    reference = int(np.argmin(np.abs(_view_yaws(params))))
+    yaws = _view_yaws(params)
+    reference = int(np.argmin(np.abs(yaws)))
     scan, landmarks = _shape_truth(subject, None if weights is None else weights[reference])
     motion = head_motion(capture, params.views, landmarks.head_height, person_rng)
     cameras = dataset_cameras(landmarks, scan, params, names, motion[:2])
@@ -152,7 +153,7 @@ def make_dataset(subject: Subject, out_dir: str | Path, params: SynthParams = Sy
         clicks = visible_clicks(seen_landmarks, cameras, name, mesh_scene(mesh))
         for label, xy in clicks.items():
             points[label][name] = np.clip(xy + noise[i, LABELS.index(label)], -0.5, np.array(params.size) - 0.5)
-        shots[name] = {"turn_index": i, "yaw_deg": float(_view_yaws(params)[i]), "exposure_gain": settings.gain,
+        shots[name] = {"turn_index": i, "yaw_deg": float(yaws[i]), "exposure_gain": settings.gain,
                        "white_balance": settings.white_balance, "pitch_roll_deg": motion[2][i],
                        "translation": motion[1][i],
                        "expression": {} if weights is None else

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from ..errors import InputError, SchemaError
+from ..io import image_folder
 
 _ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 _PATH_KEYS = ("images", "features", "scan", "landmarks")
@@ -112,7 +113,7 @@ def _from_folder(folder: Path, defaults: SubjectParams) -> list[Subject]:
     subjects = []
     for sub in sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")):
         _check_id(sub.name, folder)
-        images = sub / "images" if (sub / "images").is_dir() else sub
+        images = image_folder(sub)
         has_truth = (sub / "scan.ply").is_file() and (sub / "landmarks.json").is_file()
         subjects.append(Subject(sub.name, images, sub / "features.json", sub / "scan.ply" if has_truth else None,
                                 sub / "landmarks.json" if has_truth else None, defaults))
@@ -130,7 +131,7 @@ def _from_record(record: dict, manifest: Path, where: str, defaults: SubjectPara
     if ("scan" in paths) != ("landmarks" in paths):
         raise SchemaError(where, "give both 'scan' and 'landmarks' to evaluate, or neither")
     folder = paths["images"]
-    images = folder / "images" if (folder / "images").is_dir() else folder
+    images = image_folder(folder)
     features = paths.get("features", folder / "features.json")
     return Subject(subject_id, images, features, paths.get("scan"), paths.get("landmarks"),
                    defaults.with_values(record, where))
