@@ -8,7 +8,11 @@ the Schur complement of the points' 3x3 blocks (the reduced system has one row p
 camera parameter: at most 3 + 6 x views), poses updated on the rotation manifold
 (R <- exp([dω]x) R). Measured on the sample (1,500 tracks, 9 views): the same minimum
 as scipy's sparse `least_squares` with finite differences (the same focal length to
-1e-4 %), the calibration's three adjustments in 0.8 s where that took 4.5 s.
+1e-4 %), the calibration's three adjustments in 0.8 s where that took 4.5 s. The normal
+equations are assembled sparse (a sighting touches one view's pose and one point), so
+that their cost grows with the sightings, not with sightings x views: the adjustment
+over all 5,500 tracks of the sample (23,600 sightings) in 1.4 s CPU where the dense
+assembly took 2.1-2.9 s.
 
 Gauge: the reference view's pose is held (R = I, t = 0 in the frame of
 `selfcalib.to_reference_frame`), and the scale by holding the largest translation
@@ -20,6 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import sparse
 from scipy.spatial.transform import Rotation
 
 from .observations import Observations
@@ -137,60 +142,75 @@ def _free_columns(n_views: int, reference: int, t: np.ndarray, n_intrinsic: int,
 
 
 class _NormalEquations:
-    """JᵀJ and Jᵀr split into camera (c) and point (p) parts: U = Jcᵀ Jc (c, c),
-    W = Jcᵀ Jp (m, c, 3) and V = Jpᵀ Jp (m, 3, 3) per point, gc, gp."""
+    """JᵀJ and Jᵀr split into camera (c) and point (p) parts, kept sparse: U = Jcᵀ Jc
+    (c, c) dense, W = Jcᵀ Jp (c, 3m) sparse, V = Jpᵀ Jp as (m, 3, 3) blocks, gc, gp.
+    A sighting touches the intrinsics, its view's six pose columns and its point's three,
+    so every product costs in proportion to the sightings, not to sightings x views."""
 
     def __init__(self, state: _State, obs: Observations, residual: np.ndarray, free: _Columns):
-        Y = state.camera(obs)
+        Y, R = state.camera(obs), state.R  # R: (n, 3, 3) per view
         f, z = state.K[0, 0], Y[:, 2]
+        k = len(z)
         uv = Y[:, :2] / z[:, None]
-        dY = np.zeros((len(z), 2, 3))                      # ∂p/∂Y = f / z [[1, 0, -u], [0, 1, -v]]
+        dY = np.zeros((k, 2, 3))                           # ∂p/∂Y = f / z [[1, 0, -u], [0, 1, -v]]
         dY[:, 0, 0] = dY[:, 1, 1] = f / z
         dY[:, :, 2] = -f * uv / z[:, None]
-        RX = np.einsum("kij,kj->ki", state.R[obs.view], state.points[obs.track])
-        cam = np.zeros((len(z), 2, free.n_total))
-        cam[:, :, 0] = uv                                  # ∂p/∂f
+        RX = np.einsum("kij,kj->ki", R[obs.view], state.points[obs.track])
+        intrinsic = [uv[:, :, None]]                       # ∂p/∂f
         if free.n_intrinsic == 3:
-            cam[:, :, 1:3] = np.eye(2)                     # ∂p/∂(x0, y0)
+            intrinsic.append(np.broadcast_to(np.eye(2), (k, 2, 2)))  # ∂p/∂(x0, y0)
         pose = np.concatenate([-dY @ _skew(RX), dY], axis=2)  # ∂p/∂(dω, dt): ∂Y/∂dω = -[R X]x
-        columns = free.n_intrinsic + 6 * obs.view[:, None] + np.arange(6)
-        rows = np.arange(len(z))
-        cam[rows[:, None, None], np.arange(2)[None, :, None], columns[:, None, :]] = pose
-        Jc = cam[:, :, free.index]                         # (k, 2, c)
-        Jp = dY @ state.R[obs.view]                        # (k, 2, 3)
+        values = np.concatenate([*intrinsic, pose], axis=2)  # (k, 2, q): q = n_intrinsic + 6 columns
+        columns = np.concatenate([np.broadcast_to(np.arange(free.n_intrinsic), (len(R), free.n_intrinsic)),
+                                  free.n_intrinsic + 6 * np.arange(len(R))[:, None] + np.arange(6)], axis=1)
+        JcT = np.swapaxes(values, 1, 2)
         r = residual.reshape(-1, 2)
+        # U and gc: each view's sightings summed into its (q, q) block, then placed
+        U = np.zeros((free.n_total, free.n_total))
+        np.add.at(U, (columns[:, :, None], columns[:, None, :]), _sum_by(obs.view, JcT @ values, len(R)))
+        gc = np.zeros(free.n_total)
+        np.add.at(gc, columns, _sum_by(obs.view, (JcT @ r[:, :, None])[..., 0], len(R)))
+        self.U, self.gc = U[np.ix_(free.index, free.index)], gc[free.index]
+        Jp = dY @ R[obs.view]                              # (k, 2, 3)
         n_points = len(state.points)
-        flat = Jc.reshape(-1, Jc.shape[2])
-        self.n_intrinsic = free.n_intrinsic
-        self.U, self.gc = flat.T @ flat, flat.T @ residual
+        q = values.shape[2]
+        W = sparse.coo_matrix(((JcT @ Jp).ravel(), (np.repeat(columns[obs.view], 3, axis=1).ravel(),
+                                                   np.tile(3 * obs.track[:, None] + np.arange(3), q).ravel())),
+                              shape=(free.n_total, 3 * n_points)).tocsr()
+        self.W = W[free.index]                             # (c, 3m)
+        self.n_intrinsic, self.n_points = free.n_intrinsic, n_points
         JpT = np.swapaxes(Jp, 1, 2)
         self.V = _sum_by(obs.track, JpT @ Jp, n_points)
         self.gp = _sum_by(obs.track, (JpT @ r[:, :, None])[..., 0], n_points)
-        self.W = _sum_by(obs.track, np.swapaxes(Jc, 1, 2) @ Jp, n_points)
 
     def solve(self, damping: float) -> tuple[np.ndarray, np.ndarray]:
         """Levenberg-Marquardt step (camera (c,), points (m, 3)) for the damping λ:
         (JᵀJ + λ diag JᵀJ) δ = -Jᵀr by the Schur complement of the point blocks."""
         U = self.U + damping * np.diag(np.diag(self.U))
-        V_inv = _block_inverse(self.V + damping * self.V * np.eye(3))
-        WVi = self.W @ V_inv                               # (m, c, 3)
-        camera = -np.linalg.solve(self._schur(U, WVi), self.gc - np.einsum("mci,mi->c", WVi, self.gp))
-        points = -np.einsum("mij,mj->mi", V_inv, self.gp + np.einsum("mci,c->mi", self.W, camera))
+        V_inv = self._blocks(_block_inverse(self.V + damping * self.V * np.eye(3)))
+        WVi = self.W @ V_inv                               # (c, 3m)
+        gp = self.gp.ravel()
+        camera = -np.linalg.solve(self._schur(U, WVi), self.gc - WVi @ gp)
+        points = -(V_inv @ (gp + self.W.T @ camera)).reshape(-1, 3)
         return camera, points
 
     def intrinsic_std(self, sigma2: float) -> np.ndarray:
         """Standard deviations of the intrinsic parameters: the Gauss-Newton covariance
         σ² (JᵀJ)⁻¹ reduced to the cameras by the Schur complement of the point blocks."""
         try:
-            covariance = sigma2 * np.linalg.inv(self._schur(self.U, self.W @ _block_inverse(self.V)))
+            covariance = sigma2 * np.linalg.inv(self._schur(self.U, self.W @ self._blocks(_block_inverse(self.V))))
         except np.linalg.LinAlgError:  # a direction the sightings leave free: undetermined
             return np.full(self.n_intrinsic, np.inf)
         return np.sqrt(np.abs(np.diag(covariance)[:self.n_intrinsic]))
 
-    def _schur(self, U: np.ndarray, WVi: np.ndarray) -> np.ndarray:
-        """U - Σ_points W V⁻¹ Wᵀ, as one matrix product."""
-        c = U.shape[0]
-        return U - WVi.transpose(1, 0, 2).reshape(c, -1) @ self.W.transpose(1, 0, 2).reshape(c, -1).T
+    def _schur(self, U: np.ndarray, WVi) -> np.ndarray:
+        """U - Σ_points W V⁻¹ Wᵀ."""
+        return U - (WVi @ self.W.T).toarray()
+
+    def _blocks(self, blocks: np.ndarray):
+        """(m, 3, 3) blocks as a block-diagonal sparse matrix (3m, 3m)."""
+        return sparse.bsr_matrix((blocks, np.arange(self.n_points), np.arange(self.n_points + 1)),
+                                 shape=(3 * self.n_points,) * 2).tocsr()
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
