@@ -303,17 +303,16 @@ def _step(image_a, image_b, xa, s1_a, s1_b, mask_b, params: TrackingParams, scal
               flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     pa = xa.astype(np.float32).reshape(-1, 1, 2)
     pb, found, _ = cv2.calcOpticalFlowPyrLK(image_a, image_b, pa, guess.astype(np.float32).reshape(-1, 1, 2), **lk)
-    back, found_back, _ = cv2.calcOpticalFlowPyrLK(image_b, image_a, pb, pa.copy(), **lk)
     xb = pb.reshape(-1, 2).astype(np.float64)
     h, w = mask_b.shape
-    ok = (found.ravel() == 1) & (found_back.ravel() == 1)
-    ok &= np.linalg.norm(back.reshape(-1, 2) - xa, axis=1) <= params.max_back_px
-    inside = (xb[:, 0] >= 0) & (xb[:, 0] <= w - 1) & (xb[:, 1] >= 0) & (xb[:, 1] <= h - 1)
-    ok &= inside
-    ok[inside] &= mask_b[np.rint(xb[inside, 1]).astype(int), np.rint(xb[inside, 0]).astype(int)] > 0
+    ok = (found.ravel() == 1) & (xb[:, 0] >= 0) & (xb[:, 0] <= w - 1) & (xb[:, 1] >= 0) & (xb[:, 1] <= h - 1)
+    ok[ok] &= mask_b[np.rint(xb[ok, 1]).astype(int), np.rint(xb[ok, 0]).astype(int)] > 0
     patch = _odd(params.patch_px * scale)
     ok[ok] &= np.einsum("ij,ij->i", ncc_patches(image_a, xa[ok], patch),
                         ncc_patches(image_b, xb[ok], patch)) >= params.min_ncc
+    if ok.any():  # tracked back only where every test so far passed (each point is tracked on its own)
+        back, found_back, _ = cv2.calcOpticalFlowPyrLK(image_b, image_a, pb[ok], pa[ok].copy(), **lk)
+        ok[ok] &= (found_back.ravel() == 1) & (np.linalg.norm(back.reshape(-1, 2) - xa[ok], axis=1) <= params.max_back_px)
     ok[ok] &= _epipolar_inliers(xa[ok], xb[ok], s1_a, s1_b, params, scale)
     ok[ok] &= consistent_disparity(xa[ok], xb[ok], params, scale)
     return xb, ok
@@ -342,9 +341,10 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
     half = int(np.ceil(3 * sigma))  # the Gaussian's weight beyond 3 sigma is below 1 %
     grid = np.stack(np.meshgrid(np.arange(-half, half + 1.0), np.arange(-half, half + 1.0)), -1).reshape(-1, 2)
     weights = np.exp(-0.5 * (grid ** 2).sum(axis=1) / sigma ** 2)
-    floats = [np.float32(g) for g in images]
-    gradients = [(cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8, cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8)
-                 for g in floats]
+    # each view as (h, w, 3) float32: grey, d/dx, d/dy, so that one remap samples all three
+    stacks = [cv2.merge([g, cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8, cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8])
+              for g in (np.float32(image) for image in images)]
+    design = _GaussNewtonDesign(grid, weights)
     for s in range(n_views):
         for u in range(n_views):
             both = np.flatnonzero((seeds == s) & np.isfinite(positions[:, s, 0]) & np.isfinite(positions[:, u, 0]))
@@ -352,16 +352,14 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
                 continue
             pool = np.flatnonzero(np.isfinite(positions[:, s, 0]) & np.isfinite(positions[:, u, 0]))
             A = _local_affine(positions[pool, s], positions[pool, u], positions[both, s], params.refine_neighbours)
-            template = _sample(floats[s], positions[both, s][:, None] + grid[None])
+            template = _sample(stacks[s], positions[both, s][:, None] + grid[None])[..., 0]
             xu = positions[both, u].copy()
             for _ in range(params.refine_iterations):
-                where = xu[:, None] + grid @ np.swapaxes(A, 1, 2)
-                patch = _sample(floats[u], where)
-                gx, gy = _sample(gradients[u][0], where), _sample(gradients[u][1], where)
-                shift, dA = _gauss_newton_step(patch, gx, gy, template, weights, grid)
+                sampled = _sample(stacks[u], _warped(grid, xu, A))
+                shift, dA = design.step(sampled[..., 0], sampled[..., 1], sampled[..., 2], template)
                 xu += shift
                 A += dA
-            ncc = _ncc(_sample(floats[u], xu[:, None] + grid @ np.swapaxes(A, 1, 2)), template)
+            ncc = _ncc(_sample(stacks[u], _warped(grid, xu, A))[..., 0], template)
             good = (np.linalg.norm(xu - positions[both, u], axis=1) <= params.max_refine_px * scale) & (ncc >= params.min_ncc)
             out[both, u] = np.where(good[:, None], xu, np.nan)
     return out
@@ -382,27 +380,60 @@ def _local_affine(src, dst, at, k: int) -> np.ndarray:
     return QtP @ np.linalg.inv(PtP)
 
 
+def _warped(grid: np.ndarray, x: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """(n, k, 2) float32 positions x + A o of the offsets `grid` (k, 2) about points x
+    (n, 2), A (n, 2, 2): one matrix product over every point."""
+    out = (A.reshape(-1, 2).astype(np.float32) @ grid.T.astype(np.float32)).reshape(len(x), 2, -1)
+    out += x.astype(np.float32)[:, :, None]
+    return np.ascontiguousarray(out.transpose(0, 2, 1))
+
+
 def _sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Bilinear samples of `image` at (n, k, 2) positions: (n, k) float32."""
+    """Bilinear samples of `image` (h, w, c) at (n, k, 2) positions: (n, k, c) float32."""
     maps = np.ascontiguousarray(xy, np.float32)
-    rows = [cv2.remap(image, part[..., 0], part[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    rows = [cv2.remap(image, part, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
             for part in np.array_split(maps, max(1, -(-len(maps) // 30000)))]
-    return np.concatenate(rows).reshape(xy.shape[:2])
+    return np.concatenate(rows).reshape(*xy.shape[:2], image.shape[2])
 
 
-def _gauss_newton_step(patch, gx, gy, template, weights, grid):
-    """One Gauss-Newton step of the affine Lucas-Kanade fit of `patch` (n, k), sampled
-    at x + A o for the offsets `grid` (k, 2), to gain x `template` + bias, pixels weighted
-    by `weights` (k,): ((n, 2) shift of x, (n, 2, 2) change of A)."""
-    ox, oy = grid[:, 0], grid[:, 1]
-    J = np.stack([gx, gy, gx * ox, gx * oy, gy * ox, gy * oy, -template, -np.ones_like(template)], axis=-1)
-    weighted = np.swapaxes(J * weights[:, None], 1, 2)
-    JtJ = weighted @ J
-    # a little damping of the four warp terms, so that faint texture cannot bend the warp
-    scale = np.trace(JtJ, axis1=1, axis2=2)[:, None, None] / 8
-    JtJ = JtJ + 1e-3 * scale * np.diag([0.0, 0, 1, 1, 1, 1, 0, 0]) + 1e-6 * np.eye(8)
-    step = -np.linalg.solve(JtJ, weighted @ (patch - template)[..., None])[..., 0]
-    return np.clip(step[:, :2], -1.0, 1.0), np.clip(step[:, 2:6], -0.05, 0.05).reshape(-1, 2, 2)
+class _GaussNewtonDesign:
+    """Gauss-Newton steps of the affine Lucas-Kanade fit of patches (n, k), sampled at
+    x + A o for the offsets `grid` (k, 2), to gain x template + bias, pixels weighted by
+    `weights` (k,). Each of the Jacobian's eight columns is an image term (∂x, ∂y, the
+    template or 1) times an offset term (1, o_x or o_y), so JᵀWJ and JᵀWr are sums over
+    the pixels of two image terms' product times a weighted polynomial in the offsets:
+    (n, k) x (k, 6) matrix products instead of an (n, k, 8) Jacobian."""
+
+    BASES = (0, 1, 0, 0, 1, 1, 2, 3)    # per column: ∂x, ∂y, ∂x, ∂x, ∂y, ∂y, -template, -1
+    OFFSETS = (0, 0, 1, 2, 1, 2, 0, 0)  # per column: 1, 1, o_x, o_y, o_x, o_y, 1, 1
+    PAIRS = tuple((a, b) for a in range(4) for b in range(a, 4))
+    MOMENTS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+    def __init__(self, grid: np.ndarray, weights: np.ndarray):
+        offsets = (np.ones(len(grid)), grid[:, 0], grid[:, 1])
+        self.moments = np.stack([weights * offsets[a] * offsets[b] for a, b in self.MOMENTS], axis=1).astype(np.float32)  # (k, 6)
+        pair = {p: i for i, p in enumerate(self.PAIRS)}
+        moment = {m: i for i, m in enumerate(self.MOMENTS)}
+        columns = range(8)
+        self.pair_index = np.array([[pair[tuple(sorted((self.BASES[i], self.BASES[j])))] for j in columns]
+                                    for i in columns])
+        self.moment_index = np.array([[moment[tuple(sorted((self.OFFSETS[i], self.OFFSETS[j])))] for j in columns]
+                                      for i in columns])
+
+    def step(self, patch, gx, gy, template):
+        """One step from the patches (n, k) and their gradients: ((n, 2) shift of x,
+        (n, 2, 2) change of A)."""
+        bases = (gx, gy, -template, -np.ones_like(template))
+        sums = np.stack([(bases[a] * bases[b]) @ self.moments for a, b in self.PAIRS], axis=1)  # (n, 10, 6)
+        JtJ = sums[:, self.pair_index, self.moment_index]
+        residual = patch - template
+        first = np.stack([(b * residual) @ self.moments[:, :3] for b in bases], axis=1)        # (n, 4, 3)
+        Jtr = first[:, self.BASES, self.OFFSETS]
+        # a little damping of the four warp terms, so that faint texture cannot bend the warp
+        scale = np.trace(JtJ, axis1=1, axis2=2)[:, None, None] / 8
+        JtJ = JtJ + 1e-3 * scale * np.diag([0.0, 0, 1, 1, 1, 1, 0, 0]) + 1e-6 * np.eye(8)
+        step = -np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+        return np.clip(step[:, :2], -1.0, 1.0), np.clip(step[:, 2:6], -0.05, 0.05).reshape(-1, 2, 2)
 
 
 def _ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
