@@ -84,12 +84,15 @@ def cylindrical_texture(mesh: o3d.geometry.TriangleMesh, cameras: Cameras, image
     y_range = (local[:, 1].min(), local[:, 1].max())
     scene = mesh_scene(mesh)
     points, normals, hit = _texel_points(scene, head_frame, y_range, params.size)
-    total = np.zeros((params.size, params.size, 3))
-    weight = np.zeros((params.size, params.size))
+    texels = np.flatnonzero(hit.ravel())
+    points, normals = points.reshape(-1, 3)[texels], normals.reshape(-1, 3)[texels]
+    total = np.zeros((hit.size, 3))
+    weight = np.zeros(hit.size)
     for name in views:
-        w, colour = _view_contribution(scene, cameras, name, images[name], points, normals, hit, params)
-        total += w[..., None] * colour
-        weight += w
+        seen, w, colour = _view_contribution(scene, cameras, name, images[name], points, normals, params)
+        total[texels[seen]] += w[:, None] * colour
+        weight[texels[seen]] += w
+    total, weight = total.reshape(params.size, params.size, 3), weight.reshape(params.size, params.size)
     covered = weight > 1e-6
     texture = np.where(covered[..., None], total / np.maximum(weight, 1e-12)[..., None], 0.0)
     confidence = np.clip(weight / params.min_weight, 0.0, 1.0)
@@ -124,32 +127,27 @@ def _texel_points(scene, head_frame: Similarity, y_range, size: int):
     return points.reshape(size, size, 3), normals.reshape(size, size, 3), hit.reshape(size, size)
 
 
-def _view_contribution(scene, cameras: Cameras, name: str, image: np.ndarray, points, normals, hit, params):
-    """Weight (size, size) and colour (size, size, 3) that view `name` gives each texel;
-    only the texels whose ray met the surface are looked at."""
+def _view_contribution(scene, cameras: Cameras, name: str, image: np.ndarray, points, normals, params):
+    """What view `name` gives the texels at `points` (n, 3) with `normals` (n, 3): the
+    indices of those it sees, their weights and (., 3) colours."""
     view = cameras.views[name]
-    idx = np.flatnonzero(hit.ravel())
-    p, n = points.reshape(-1, 3)[idx], normals.reshape(-1, 3)[idx]
-    to_camera = view.centre - p
+    to_camera = view.centre - points
     distance = np.linalg.norm(to_camera, axis=1)
-    cosine = np.einsum("ij,ij->i", n, to_camera) / np.maximum(distance, 1e-12)
-    pixels = cameras.project(name, p)
+    cosine = np.einsum("ij,ij->i", normals, to_camera) / np.maximum(distance, 1e-12)
+    facing = np.flatnonzero(cosine > params.min_cosine)
+    pixels = cameras.project(name, points[facing])
     h, w = image.shape[:2]
     inside = (pixels[:, 0] >= 0) & (pixels[:, 0] <= w - 1) & (pixels[:, 1] >= 0) & (pixels[:, 1] <= h - 1)
-    candidate = np.flatnonzero(inside & (cosine > params.min_cosine))
+    candidate, pixels = facing[inside], pixels[inside]
     rays = np.hstack([np.repeat(view.centre[None], len(candidate), 0), -to_camera[candidate] / distance[candidate, None]])
     first = scene.cast_rays(float_tensor(rays))["t_hit"].numpy().astype(float)
-    seen = np.zeros(len(idx), bool)
-    seen[candidate] = np.abs(first - distance[candidate]) <= params.depth_tolerance * distance[candidate]
+    visible = np.abs(first - distance[candidate]) <= params.depth_tolerance * distance[candidate]
+    seen, pixels = candidate[visible], pixels[visible]
     edge = _silhouette_distance(scene, cameras, name, (w, h), head_mask(image, params.background_tolerance))
     px = np.clip(np.rint(pixels), 0, [w - 1, h - 1]).astype(int)
     feather = np.clip(edge[px[:, 1], px[:, 0]] / params.feather_px, 0.0, 1.0)
-    squareness = np.clip((cosine - params.min_cosine) / (1 - params.min_cosine), 0.0, 1.0) ** params.cosine_power
-    weight = np.zeros(hit.size)
-    weight[idx] = np.where(seen, squareness * _smoothstep(feather), 0.0)
-    colour = np.zeros((hit.size, 3))
-    colour[idx] = _bilinear_at(image, pixels)
-    return weight.reshape(hit.shape), colour.reshape(*hit.shape, 3)
+    squareness = np.clip((cosine[seen] - params.min_cosine) / (1 - params.min_cosine), 0.0, 1.0) ** params.cosine_power
+    return seen, squareness * _smoothstep(feather), _bilinear_at(image, pixels)
 
 
 def _bilinear_at(image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
@@ -170,12 +168,14 @@ def head_mask(image: np.ndarray, tolerance: float) -> np.ndarray:
     channel difference, RGB levels) that join the image border through such pixels, so a
     highlight on the face in the background's colour stays head. A border of no single
     colour leaves little or nothing out."""
-    frame = np.concatenate([image[0], image[-1], image[:, 0], image[:, -1]]).astype(np.int16)
+    frame = np.concatenate([image[0], image[-1], image[:, 0], image[:, -1]])
     background = np.median(frame, axis=0)
-    alike = (np.abs(image.astype(np.int16) - background).max(axis=2) <= tolerance).astype(np.uint8)
+    alike = cv2.inRange(image, background - tolerance, background + tolerance)  # every channel within
     _, labels = cv2.connectedComponents(alike, connectivity=4)
-    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
-    return ~(np.isin(labels, border[border > 0]))
+    background_label = np.zeros(labels.max() + 1, bool)
+    border = np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
+    background_label[border[border > 0]] = True
+    return ~background_label[labels]
 
 
 def _silhouette_distance(scene, cameras: Cameras, name: str, size, head: np.ndarray, step: int = 4) -> np.ndarray:
@@ -189,7 +189,7 @@ def _silhouette_distance(scene, cameras: Cameras, name: str, size, head: np.ndar
     view = cameras.views[name]
     u, v = np.meshgrid(np.arange(0, w, step, dtype=float), np.arange(0, h, step, dtype=float))
     pixels = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3)
-    directions = np.einsum("ji,jk,nk->ni", view.R, np.linalg.inv(cameras.K), pixels)
+    directions = pixels @ (view.R.T @ np.linalg.inv(cameras.K)).T
     origins = np.repeat(view.centre[None], len(directions), 0)
     mask = np.isfinite(scene.cast_rays(float_tensor(np.hstack([origins, directions])))["t_hit"].numpy())
     mesh = cv2.resize(mask.reshape(u.shape).astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
