@@ -341,25 +341,26 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
     half = int(np.ceil(3 * sigma))  # the Gaussian's weight beyond 3 sigma is below 1 %
     grid = np.stack(np.meshgrid(np.arange(-half, half + 1.0), np.arange(-half, half + 1.0)), -1).reshape(-1, 2)
     weights = np.exp(-0.5 * (grid ** 2).sum(axis=1) / sigma ** 2)
-    # each view as (h, w, 3) float32: grey, d/dx, d/dy, so that one remap samples all three
-    stacks = [cv2.merge([g, cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8, cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8])
-              for g in (np.float32(image) for image in images)]
     design = _GaussNewtonDesign(grid, weights)
-    for s in range(n_views):
-        for u in range(n_views):
+    for u in range(n_views):
+        # view u as (h, w, 3) float32: grey, d/dx, d/dy, so that one remap samples all three;
+        # one view at a time, so that memory does not grow with the views
+        g = np.float32(images[u])
+        stack = cv2.merge([g, cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8, cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8])
+        for s in range(n_views):
             both = np.flatnonzero((seeds == s) & np.isfinite(positions[:, s, 0]) & np.isfinite(positions[:, u, 0]))
             if u == s or len(both) == 0:
                 continue
             pool = np.flatnonzero(np.isfinite(positions[:, s, 0]) & np.isfinite(positions[:, u, 0]))
             A = _local_affine(positions[pool, s], positions[pool, u], positions[both, s], params.refine_neighbours)
-            template = _sample(stacks[s], positions[both, s][:, None] + grid[None])[..., 0]
+            template = _sample(np.float32(images[s]), positions[both, s][:, None] + grid[None])[..., 0]
             xu = positions[both, u].copy()
             for _ in range(params.refine_iterations):
-                sampled = _sample(stacks[u], _warped(grid, xu, A))
+                sampled = _sample(stack, _warped(grid, xu, A))
                 shift, dA = design.step(sampled[..., 0], sampled[..., 1], sampled[..., 2], template)
                 xu += shift
                 A += dA
-            ncc = _ncc(_sample(stacks[u], _warped(grid, xu, A))[..., 0], template)
+            ncc = _ncc(_sample(stack, _warped(grid, xu, A))[..., 0], template)
             good = (np.linalg.norm(xu - positions[both, u], axis=1) <= params.max_refine_px * scale) & (ncc >= params.min_ncc)
             out[both, u] = np.where(good[:, None], xu, np.nan)
     return out
@@ -389,11 +390,11 @@ def _warped(grid: np.ndarray, x: np.ndarray, A: np.ndarray) -> np.ndarray:
 
 
 def _sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Bilinear samples of `image` (h, w, c) at (n, k, 2) positions: (n, k, c) float32."""
+    """Bilinear samples of `image` (h, w) or (h, w, c) at (n, k, 2) positions: (n, k, c) float32."""
     maps = np.ascontiguousarray(xy, np.float32)
     rows = [cv2.remap(image, part, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
             for part in np.array_split(maps, max(1, -(-len(maps) // 30000)))]
-    return np.concatenate(rows).reshape(*xy.shape[:2], image.shape[2])
+    return np.concatenate(rows).reshape(*xy.shape[:2], -1)
 
 
 class _GaussNewtonDesign:
