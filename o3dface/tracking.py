@@ -181,14 +181,21 @@ def ncc_patches(grey: np.ndarray, xy: np.ndarray, patch: int) -> np.ndarray:
     """(n, patch²) float32 zero-mean unit-norm patches around the rounded points (n, 2):
     the dot product of two rows is their NCC."""
     half = patch // 2
-    padded = np.pad(np.asarray(grey, np.float32), half, mode="reflect")
-    h, w = np.shape(grey)[:2]
-    col, row = (np.clip(np.rint(xy), 0, [w - 1, h - 1]).astype(int) + half).T  # a point on the border's edge
+    grey = np.asarray(grey)
+    h, w = grey.shape[:2]
+    col, row = np.clip(np.rint(xy), 0, [w - 1, h - 1]).astype(int).T  # a point on the border's edge
     offsets = np.arange(-half, half + 1)
-    rows = padded[row[:, None, None] + offsets[None, :, None], col[:, None, None] + offsets[None, None, :]]
-    flat = rows.reshape(len(xy), patch * patch)
+    rows = grey[_reflected(row[:, None] + offsets, h)[:, :, None], _reflected(col[:, None] + offsets, w)[:, None, :]]
+    flat = rows.reshape(len(xy), patch * patch).astype(np.float32)
     flat = flat - flat.mean(axis=1, keepdims=True)
     return flat / np.maximum(np.linalg.norm(flat, axis=1, keepdims=True), 1e-6)
+
+
+def _reflected(index: np.ndarray, n: int) -> np.ndarray:
+    """Indices reflected into [0, n) about the first and last ones (numpy's "reflect" padding)."""
+    period = 2 * (n - 1) if n > 1 else 1
+    index = np.abs(index) % period
+    return np.where(index > n - 1, period - index, index)
 
 
 def consistent_disparity(xa: np.ndarray, xb: np.ndarray, params, scale: float) -> np.ndarray:
@@ -355,11 +362,15 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
             A = _local_affine(positions[pool, s], positions[pool, u], positions[both, s], params.refine_neighbours)
             template = _sample(np.float32(images[s]), positions[both, s][:, None] + grid[None])[..., 0]
             xu = positions[both, u].copy()
-            for _ in range(params.refine_iterations):
-                sampled = _sample(stack, _warped(grid, xu, A))
-                shift, dA = design.step(sampled[..., 0], sampled[..., 1], sampled[..., 2], template)
-                xu += shift
-                A += dA
+            active = np.arange(len(both))
+            for _ in range(params.refine_iterations):  # a point stops once its steps are below 1e-3 px
+                sampled = _sample(stack, _warped(grid, xu[active], A[active]))
+                shift, dA = design.step(sampled[..., 0], sampled[..., 1], sampled[..., 2], template[active])
+                xu[active] += shift
+                A[active] += dA
+                active = active[np.abs(shift).max(axis=1) >= 1e-3]
+                if not len(active):
+                    break
             ncc = _ncc(_sample(stack, _warped(grid, xu, A))[..., 0], template)
             good = (np.linalg.norm(xu - positions[both, u], axis=1) <= params.max_refine_px * scale) & (ncc >= params.min_ncc)
             out[both, u] = np.where(good[:, None], xu, np.nan)
