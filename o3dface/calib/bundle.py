@@ -8,11 +8,13 @@ the Schur complement of the points' 3x3 blocks (the reduced system has one row p
 camera parameter: at most 3 + 6 x views), poses updated on the rotation manifold
 (R <- exp([dω]x) R). Measured on the sample (1,500 tracks, 9 views): the same minimum
 as scipy's sparse `least_squares` with finite differences (the same focal length to
-1e-4 %), the calibration's three adjustments in 0.8 s where that took 4.5 s. The normal
-equations are assembled sparse (a sighting touches one view's pose and one point), so
-that their cost grows with the sightings, not with sightings x views: the adjustment
-over all 5,500 tracks of the sample (23,600 sightings) in 1.4 s CPU where the dense
-assembly took 2.1-2.9 s.
+1e-4 %), the calibration's three adjustments in 0.8 s where that took 4.5 s. A sighting
+touches the intrinsics, one view's pose and one point, so the normal equations are
+assembled a view at a time and the Schur complement a pair of views at a time, over the
+points both see, never as a (sightings x all camera parameters) matrix: the adjustment
+over all 5,500 tracks of the sample at 9 views (23,600 sightings) in 1.2 s of CPU
+against 2.1-2.9 s with the dense assembly, over all 16,300 at 33 views (154,000
+sightings) in 10 s against 23 s.
 
 Gauge: the reference view's pose is held (R = I, t = 0 in the frame of
 `selfcalib.to_reference_frame`), and the scale by holding the largest translation
@@ -24,7 +26,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import sparse
 from scipy.spatial.transform import Rotation
 
 from .observations import Observations
@@ -68,7 +69,8 @@ def bundle_adjust(K, R, t, points, obs: Observations, reference: int, unit_px: f
     free = _free_columns(len(R), reference, t, 3 if params.free_principal_point else 1, params.hold_focal)
     residual = state.residuals(obs)
     cost, damping, steps = float(residual @ residual), 1e-3, 0
-    system = _NormalEquations(state, obs, residual, free)  # always linearised at `state`
+    pairs = _ViewPairs(obs, len(R))
+    system = _NormalEquations(state, obs, residual, free, pairs)  # always linearised at `state`
     for steps in range(1, params.max_evaluations + 1):
         trial = state.moved(*system.solve(damping), free)
         trial_residual = trial.residuals(obs)
@@ -76,7 +78,7 @@ def bundle_adjust(K, R, t, points, obs: Observations, reference: int, unit_px: f
         if trial_cost < cost:
             converged = cost - trial_cost < params.tolerance * cost
             state, residual, cost, damping = trial, trial_residual, trial_cost, max(damping / 10, 1e-12)
-            system = _NormalEquations(state, obs, residual, free)
+            system = _NormalEquations(state, obs, residual, free, pairs)
             if converged:
                 break
         else:
@@ -141,13 +143,31 @@ def _free_columns(n_views: int, reference: int, t: np.ndarray, n_intrinsic: int,
     return _Columns(n_views, n_intrinsic, held)
 
 
-class _NormalEquations:
-    """JᵀJ and Jᵀr split into camera (c) and point (p) parts, kept sparse: U = Jcᵀ Jc
-    (c, c) dense, W = Jcᵀ Jp (c, 3m) sparse, V = Jpᵀ Jp as (m, 3, 3) blocks, gc, gp.
-    A sighting touches the intrinsics, its view's six pose columns and its point's three,
-    so every product costs in proportion to the sightings, not to sightings x views."""
+class _ViewPairs:
+    """Each view's sightings (`by_view`), and for every pair of views (v <= w) the
+    sightings in v and in w of the points both see: the Schur complement's (v, w) block
+    sums over exactly those points."""
 
-    def __init__(self, state: _State, obs: Observations, residual: np.ndarray, free: _Columns):
+    def __init__(self, obs: Observations, n_views: int):
+        order = np.lexsort((obs.track, obs.view))
+        self.by_view = by_view = np.split(order, np.searchsorted(obs.view[order], np.arange(1, n_views)))
+        self.pairs = []
+        for v in range(n_views):
+            for w in range(v, n_views):
+                _, a, b = np.intersect1d(obs.track[by_view[v]], obs.track[by_view[w]], assume_unique=True,
+                                         return_indices=True)
+                if len(a):
+                    self.pairs.append((v, w, by_view[v][a], by_view[w][b]))
+
+
+class _NormalEquations:
+    """JᵀJ and Jᵀr split into camera (c) and point (p) parts: U = Jcᵀ Jc (c, c), V = Jpᵀ
+    Jp as (m, 3, 3) blocks, gc, gp, and W = Jcᵀ Jp kept as one (3, q) block a sighting
+    (q: the intrinsics and its view's six pose columns). The Schur complement sums, for
+    each pair of views, over the points both see: its cost grows with the sightings and
+    the views' overlap, not with sightings x views."""
+
+    def __init__(self, state: _State, obs: Observations, residual: np.ndarray, free: _Columns, pairs: _ViewPairs):
         Y, R = state.camera(obs), state.R  # R: (n, 3, 3) per view
         f, z = state.K[0, 0], Y[:, 2]
         k = len(z)
@@ -160,57 +180,62 @@ class _NormalEquations:
         if free.n_intrinsic == 3:
             intrinsic.append(np.broadcast_to(np.eye(2), (k, 2, 2)))  # ∂p/∂(x0, y0)
         pose = np.concatenate([-dY @ _skew(RX), dY], axis=2)  # ∂p/∂(dω, dt): ∂Y/∂dω = -[R X]x
-        values = np.concatenate([*intrinsic, pose], axis=2)  # (k, 2, q): q = n_intrinsic + 6 columns
-        columns = np.concatenate([np.broadcast_to(np.arange(free.n_intrinsic), (len(R), free.n_intrinsic)),
-                                  free.n_intrinsic + 6 * np.arange(len(R))[:, None] + np.arange(6)], axis=1)
-        JcT = np.swapaxes(values, 1, 2)
+        values = np.concatenate([*intrinsic, pose], axis=2)  # (k, 2, q)
+        # each view's q columns among all camera parameters (the intrinsics are shared)
+        self.columns = np.concatenate([np.broadcast_to(np.arange(free.n_intrinsic), (len(R), free.n_intrinsic)),
+                                       free.n_intrinsic + 6 * np.arange(len(R))[:, None] + np.arange(6)], axis=1)
         r = residual.reshape(-1, 2)
-        # U and gc: each view's sightings summed into its (q, q) block, then placed
-        U = np.zeros((free.n_total, free.n_total))
-        np.add.at(U, (columns[:, :, None], columns[:, None, :]), _sum_by(obs.view, JcT @ values, len(R)))
-        gc = np.zeros(free.n_total)
-        np.add.at(gc, columns, _sum_by(obs.view, (JcT @ r[:, :, None])[..., 0], len(R)))
+        U, gc = np.zeros((free.n_total, free.n_total)), np.zeros(free.n_total)
+        for columns, sightings in zip(self.columns, pairs.by_view):  # one matrix product a view
+            J = values[sightings].reshape(-1, values.shape[2])  # (2 k_v, q)
+            U[np.ix_(columns, columns)] += J.T @ J
+            gc[columns] += J.T @ r[sightings].ravel()
         self.U, self.gc = U[np.ix_(free.index, free.index)], gc[free.index]
         Jp = dY @ R[obs.view]                              # (k, 2, 3)
-        n_points = len(state.points)
-        q = values.shape[2]
-        W = sparse.coo_matrix(((JcT @ Jp).ravel(), (np.repeat(columns[obs.view], 3, axis=1).ravel(),
-                                                   np.tile(3 * obs.track[:, None] + np.arange(3), q).ravel())),
-                              shape=(free.n_total, 3 * n_points)).tocsr()
-        self.W = W[free.index]                             # (c, 3m)
-        self.n_intrinsic, self.n_points = free.n_intrinsic, n_points
         JpT = np.swapaxes(Jp, 1, 2)
-        self.V = _sum_by(obs.track, JpT @ Jp, n_points)
-        self.gp = _sum_by(obs.track, (JpT @ r[:, :, None])[..., 0], n_points)
+        self.B = JpT @ values                              # (k, 3, q): W's block of each sighting, transposed
+        self.V = _sum_by(obs.track, JpT @ Jp, len(state.points))
+        self.gp = _sum_by(obs.track, (JpT @ r[:, :, None])[..., 0], len(state.points))
+        self.obs, self.free, self.pairs = obs, free, pairs
 
     def solve(self, damping: float) -> tuple[np.ndarray, np.ndarray]:
         """Levenberg-Marquardt step (camera (c,), points (m, 3)) for the damping λ:
         (JᵀJ + λ diag JᵀJ) δ = -Jᵀr by the Schur complement of the point blocks."""
         U = self.U + damping * np.diag(np.diag(self.U))
-        V_inv = self._blocks(_block_inverse(self.V + damping * self.V * np.eye(3)))
-        WVi = self.W @ V_inv                               # (c, 3m)
-        gp = self.gp.ravel()
-        camera = -np.linalg.solve(self._schur(U, WVi), self.gc - WVi @ gp)
-        points = -(V_inv @ (gp + self.W.T @ camera)).reshape(-1, 3)
+        V_inv = _block_inverse(self.V + damping * self.V * np.eye(3))
+        S, VB = self._schur(U, V_inv)
+        WVi_gp = np.zeros(self.free.n_total)
+        np.add.at(WVi_gp, self.columns, _sum_by(self.obs.view, np.einsum("kiq,ki->kq", VB, self.gp[self.obs.track]),
+                                                len(self.columns)))
+        WVi_gp = WVi_gp[self.free.index]
+        camera = -np.linalg.solve(S, self.gc - WVi_gp)
+        full = np.zeros(self.free.n_total)
+        full[self.free.index] = camera
+        Wt_camera = _sum_by(self.obs.track, np.einsum("kiq,kq->ki", self.B, full[self.columns[self.obs.view]]),
+                            len(self.V))
+        points = -np.einsum("mij,mj->mi", V_inv, self.gp + Wt_camera)
         return camera, points
 
     def intrinsic_std(self, sigma2: float) -> np.ndarray:
         """Standard deviations of the intrinsic parameters: the Gauss-Newton covariance
         σ² (JᵀJ)⁻¹ reduced to the cameras by the Schur complement of the point blocks."""
         try:
-            covariance = sigma2 * np.linalg.inv(self._schur(self.U, self.W @ self._blocks(_block_inverse(self.V))))
+            covariance = sigma2 * np.linalg.inv(self._schur(self.U, _block_inverse(self.V))[0])
         except np.linalg.LinAlgError:  # a direction the sightings leave free: undetermined
-            return np.full(self.n_intrinsic, np.inf)
-        return np.sqrt(np.abs(np.diag(covariance)[:self.n_intrinsic]))
+            return np.full(self.free.n_intrinsic, np.inf)
+        return np.sqrt(np.abs(np.diag(covariance)[:self.free.n_intrinsic]))
 
-    def _schur(self, U: np.ndarray, WVi) -> np.ndarray:
-        """U - Σ_points W V⁻¹ Wᵀ."""
-        return U - (WVi @ self.W.T).toarray()
-
-    def _blocks(self, blocks: np.ndarray):
-        """(m, 3, 3) blocks as a block-diagonal sparse matrix (3m, 3m)."""
-        return sparse.bsr_matrix((blocks, np.arange(self.n_points), np.arange(self.n_points + 1)),
-                                 shape=(3 * self.n_points,) * 2).tocsr()
+    def _schur(self, U: np.ndarray, V_inv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """U - Σ_points W V⁻¹ Wᵀ, and V⁻¹ Wᵀ per sighting (k, 3, q)."""
+        VB = V_inv[self.obs.track] @ self.B
+        q = self.B.shape[2]
+        full = np.zeros((self.free.n_total, self.free.n_total))
+        for v, w, a, b in self.pairs.pairs:
+            block = VB[a].reshape(-1, q).T @ self.B[b].reshape(-1, q)  # Σ over their points of W_v V⁻¹ W_wᵀ
+            full[np.ix_(self.columns[v], self.columns[w])] += block
+            if v != w:
+                full[np.ix_(self.columns[w], self.columns[v])] += block.T
+        return U - full[np.ix_(self.free.index, self.free.index)], VB
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
