@@ -120,13 +120,15 @@ def flip_to_delaunay(vertices, triangles, max_dihedral_deg: float, sweeps: int =
 
 
 def collapse_needles(vertices, triangles, max_ratio: float, fixed: np.ndarray | None = None):
-    """Collapse the shortest edge of each facet above `max_ratio` whose shortest edge is
-    much shorter than its others (a needle), when the link condition holds, both ends are
-    interior, at most one is `fixed` ((n,) bool; the edge then collapses onto it), and no
+    """Collapse a short edge of each facet above `max_ratio` (its shortest, else its
+    second shortest: a cap, whose obtuse corner sits near its longest edge, has two short
+    ones) when the link condition holds, at most one end is `fixed` ((n,) bool) or on the
+    border (the edge then collapses onto that end, so the border keeps its shape), and no
     neighbouring facet folds. Returns (vertices, triangles, count)."""
     ratio = radius_edge_ratios(vertices, triangles)
     fixed = np.zeros(len(vertices), bool) if fixed is None else fixed
     adjacency, border = _adjacency(triangles, len(vertices))
+    held = fixed | border
     vertices, triangles = vertices.copy(), triangles.copy()
     touched = np.zeros(len(vertices), bool)
     alive = np.ones(len(triangles), bool)
@@ -136,24 +138,22 @@ def collapse_needles(vertices, triangles, max_ratio: float, fixed: np.ndarray | 
             continue
         corners = vertices[triangles[f]]
         lengths = np.linalg.norm(corners[[1, 2, 0]] - corners, axis=1)
-        k = int(np.argmin(lengths))
-        u, w = int(triangles[f, k]), int(triangles[f, (k + 1) % 3])
-        if fixed[w]:
-            u, w = w, u
-        if touched[u] or touched[w] or border[u] or border[w] or fixed[w]:
-            continue
-        common = adjacency[u].multiply(adjacency[w]).nnz
-        if common != 2:
-            continue
-        merged = vertices[u].copy() if fixed[u] else 0.5 * (vertices[u] + vertices[w])
-        if not _collapse_keeps_normals(vertices, triangles, alive, u, w, merged):
-            continue
-        touched[adjacency[u].indices] = touched[adjacency[w].indices] = True
-        alive[alive & (triangles == u).any(axis=1) & (triangles == w).any(axis=1)] = False
-        triangles[triangles == w] = u
-        vertices[u] = merged
-        touched[[u, w]] = True
-        count += 1
+        for k in np.argsort(lengths)[:2]:
+            u, w = int(triangles[f, k]), int(triangles[f, (k + 1) % 3])
+            if held[w]:
+                u, w = w, u
+            if touched[u] or touched[w] or held[w] or adjacency[u].multiply(adjacency[w]).nnz != 2:
+                continue
+            merged = vertices[u].copy() if held[u] else 0.5 * (vertices[u] + vertices[w])
+            if not _collapse_keeps_normals(vertices, triangles, alive, u, w, merged, ratio[f]):
+                continue
+            touched[adjacency[u].indices] = touched[adjacency[w].indices] = True
+            alive[alive & (triangles == u).any(axis=1) & (triangles == w).any(axis=1)] = False
+            triangles[triangles == w] = u
+            vertices[u] = merged
+            touched[[u, w]] = True
+            count += 1
+            break
     return vertices, triangles[alive], count
 
 
@@ -225,13 +225,15 @@ def _facet_disjoint(candidates, score, f1, f2, n_facets) -> np.ndarray:
     return chosen[once[:len(chosen)] & once[len(chosen):]]
 
 
-def _collapse_keeps_normals(vertices, triangles, alive, u, w, merged) -> bool:
-    """No facet around u or w (other than the two removed) turns by more than 60 deg."""
+def _collapse_keeps_normals(vertices, triangles, alive, u, w, merged, worst: float) -> bool:
+    """No facet around u or w (other than the two removed) turns by more than 60 deg or
+    ends above the radius-edge ratio `worst` (that of the facet the collapse removes)."""
     around = alive & ((triangles == u) | (triangles == w)).any(axis=1)
     around &= ~((triangles == u).any(axis=1) & (triangles == w).any(axis=1))
     tris = triangles[around]
     before = triangle_normals(vertices, tris)
     moved = vertices.copy()
     moved[[u, w]] = merged
-    after = triangle_normals(moved, np.where(tris == w, u, tris))
-    return bool(np.all(np.einsum("ij,ij->i", before, after) > 0.5))
+    tris = np.where(tris == w, u, tris)
+    after = triangle_normals(moved, tris)
+    return bool(np.all(np.einsum("ij,ij->i", before, after) > 0.5) and np.all(radius_edge_ratios(moved, tris) < worst))
