@@ -51,3 +51,23 @@ def test_improvement_beats_pymeshlab_laplacian_on_quality_and_shape():
     assert radius_error["ours"] < 0.5 * radius_error["pymeshlab"]
     assert measure(ours).max_radius_edge_ratio < measure(reference).max_radius_edge_ratio
     assert measure(reference).max_radius_edge_ratio > 2.0
+
+
+def test_a_cap_on_the_border_collapses_onto_it():
+    """A flat grid whose vertex next to the border sits 0.1 from a border edge (a cap,
+    radius-edge ratio 2.55, both its short edges ending on the border): collapsed onto a
+    border vertex, which keeps its place, and no facet is left above 2."""
+    from o3dface.filters.improve import collapse_needles
+    from o3dface.filters.quality import radius_edge_ratios
+    n = 6
+    x, y = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
+    vertices = np.column_stack([x.ravel(), y.ravel(), np.zeros(n * n)])
+    index = np.arange(n * n).reshape(n, n)
+    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, 1:].ravel(), index[1:, :-1].ravel()
+    triangles = np.vstack([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
+    vertices[index[1, 2]] = [1.5, 0.1, 0.0]
+    assert radius_edge_ratios(vertices, triangles).max() > 2.5
+    out_v, out_t, count = collapse_needles(vertices, triangles, 2.0)
+    assert count == 1 and radius_edge_ratios(out_v, out_t).max() <= 2.0
+    border = np.sort(np.r_[index[0], index[-1], index[:, 0], index[:, -1]])
+    assert np.allclose(out_v[border], vertices[border])
