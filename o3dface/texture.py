@@ -24,6 +24,7 @@ import open3d as o3d
 
 from .errors import InputError
 from .io import Cameras
+from .parallel import in_groups, in_parallel
 from .raycasting import float_tensor, mesh_scene
 from .transforms import Similarity
 
@@ -88,10 +89,11 @@ def cylindrical_texture(mesh: o3d.geometry.TriangleMesh, cameras: Cameras, image
     points, normals = points.reshape(-1, 3)[texels], normals.reshape(-1, 3)[texels]
     total = np.zeros((hit.size, 3))
     weight = np.zeros(hit.size)
-    for name in views:
-        seen, w, colour = _view_contribution(scene, cameras, name, images[name], points, normals, params)
-        total[texels[seen]] += w[:, None] * colour
-        weight[texels[seen]] += w
+    contribution = lambda name: _view_contribution(scene, cameras, name, images[name], points, normals, params)
+    for group in in_groups(views):  # a few views at once, added in their order (the same sums every run)
+        for seen, w, colour in in_parallel(contribution, group):
+            total[texels[seen]] += w[:, None] * colour
+            weight[texels[seen]] += w
     total, weight = total.reshape(params.size, params.size, 3), weight.reshape(params.size, params.size)
     covered = weight > 1e-6
     texture = np.where(covered[..., None], total / np.maximum(weight, 1e-12)[..., None], 0.0)

@@ -29,6 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import InputError
+from .parallel import in_parallel
 
 
 @dataclass(frozen=True)
@@ -349,9 +350,10 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
     grid = np.stack(np.meshgrid(np.arange(-half, half + 1.0), np.arange(-half, half + 1.0)), -1).reshape(-1, 2)
     weights = np.exp(-0.5 * (grid ** 2).sum(axis=1) / sigma ** 2)
     design = _GaussNewtonDesign(grid, weights)
-    for u in range(n_views):
-        # view u as (h, w, 3) float32: grey, d/dx, d/dy, so that one remap samples all three;
-        # one view at a time, so that memory does not grow with the views
+
+    def measure_in(u: int) -> None:
+        # view u as (h, w, 3) float32: grey, d/dx, d/dy, so that one remap samples all
+        # three; one view at a time a thread, so that memory does not grow with the views
         g = np.float32(images[u])
         stack = cv2.merge([g, cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8, cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8])
         for s in range(n_views):
@@ -374,6 +376,8 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
             ncc = _ncc(_sample(stack, _warped(grid, xu, A))[..., 0], template)
             good = (np.linalg.norm(xu - positions[both, u], axis=1) <= params.max_refine_px * scale) & (ncc >= params.min_ncc)
             out[both, u] = np.where(good[:, None], xu, np.nan)
+
+    in_parallel(measure_in, range(n_views))  # each view's sightings are its own column of `out`
     return out
 
 
