@@ -15,6 +15,8 @@ enough for the few tens of views a head is photographed in).
 """
 from __future__ import annotations
 
+from itertools import combinations
+
 import numpy as np
 
 from .io import Features
@@ -22,6 +24,8 @@ from .io import Features
 #: Labels two views must share for their affine residual to mean anything (an affine
 #: map fits three points exactly).
 MIN_SHARED = 4
+#: Labels the affine residual may leave out (wrong clicks).
+TRIMMED = 2
 
 
 def turning_order(features: Features, names: list[str]) -> list[str]:
@@ -80,15 +84,33 @@ def shortest_chain(D: np.ndarray) -> np.ndarray:
 
 def _affine_residual(a: np.ndarray, b: np.ndarray) -> float:
     """Relative residual of the affine fit a -> b over the labels both hold (NaN rows:
-    not held); NaN when they share fewer than MIN_SHARED."""
+    not held), the least of the fits that leave out up to TRIMMED labels while at least
+    MIN_SHARED + 2 remain (a click 20 px off makes every pair with its view look far
+    apart: measured on the photo preset of the sample, two such clicks in one view swapped
+    it with its neighbour, and tracking across the 20° gaps failed); NaN when they share
+    fewer than MIN_SHARED."""
     both = np.isfinite(a[:, 0]) & np.isfinite(b[:, 0])
     if both.sum() < MIN_SHARED:
         return np.nan
     a, b = a[both], b[both]
-    A = np.hstack([a, np.ones((len(a), 1))])
-    residual = A @ np.linalg.lstsq(A, b, rcond=None)[0] - b
-    spread = np.sqrt(np.mean(np.sum((b - b.mean(axis=0)) ** 2, axis=1)))
-    return float(np.sqrt(np.mean(np.sum(residual ** 2, axis=1))) / max(spread, 1e-12))
+    keep = _subsets(len(a), max(0, min(TRIMMED, len(a) - MIN_SHARED - 2)))     # (s, m) bool
+    A = np.hstack([a, np.ones((len(a), 1))])[None] * keep[:, :, None]          # dropped rows zero
+    fit = np.linalg.pinv(A) @ (b[None] * keep[:, :, None])                     # (s, 3, 2)
+    residual = np.sum((A @ fit - b) ** 2, axis=2) * keep
+    centre = (b[None] * keep[:, :, None]).sum(axis=1) / keep.sum(axis=1)[:, None]
+    spread = np.sum(np.sum((b[None] - centre[:, None]) ** 2, axis=2) * keep, axis=1)
+    return float(np.sqrt(np.min(residual.sum(axis=1) / np.maximum(spread, 1e-24))))
+
+
+def _subsets(m: int, dropped: int) -> np.ndarray:
+    """(s, m) bool: every way to keep m items but at most `dropped` of them."""
+    masks = [np.ones(m, bool)]
+    for k in range(1, dropped + 1):
+        for left_out in combinations(range(m), k):
+            mask = np.ones(m, bool)
+            mask[list(left_out)] = False
+            masks.append(mask)
+    return np.array(masks)
 
 
 def _greedy_chain(D: np.ndarray, start: int) -> np.ndarray:

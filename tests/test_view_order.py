@@ -48,3 +48,18 @@ def test_dissimilarity_grows_with_the_angle_between_views():
     D = view_dissimilarity(_turn_clicks(np.linspace(-40, 40, 9), names, noise_px=0.0), names)
     np.testing.assert_allclose(D, D.T)
     assert np.all(np.diff(D[0]) > 0) and np.all(np.diff(D[8][::-1]) > 0)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_two_wrong_clicks_in_one_view_leave_the_order(seed):
+    """Two clicks 20-30 px off in one view (the photo preset's click outliers) would make
+    every pair with that view look far apart; the trimmed affine residual ignores them."""
+    yaws = np.linspace(-40, 40, 9)
+    rng = np.random.default_rng(seed)
+    names = [f"IMG_{1000 + k}.png" for k in rng.permutation(9)]
+    clicks = _turn_clicks(yaws, names, seed=seed)
+    view = names[int(rng.integers(1, 8))]
+    for label in ("nose_tip", "mouth_left"):
+        angle = rng.uniform(0, 2 * np.pi)
+        clicks.points[label][view] = clicks.points[label][view] + rng.uniform(20, 30) * np.array([np.cos(angle), np.sin(angle)])
+    assert turning_order(clicks, sorted(names)) in (names, names[::-1])
