@@ -157,6 +157,33 @@ class Tracks:
         new_index[order] = np.arange(len(order))
         return Observations.from_arrays(self.view, new_index[self.track], self.xy, source="tracks")
 
+    def expression_tracks(self) -> np.ndarray:
+        """(n_tracks,) bool in `observations()` order: the S2 tracks below the midpoint
+        from the eyes' inner corners to the mouth corners (their sightings' mean position
+        along that axis, in each view's own S1 clicks): the lips and jaw, which a talking
+        face moves apart from the skull. False where a view lacks those labels."""
+        order = np.argsort([label is None for label in self.labels], kind="stable")
+        n_views = len(self.views)
+
+        def centre(labels):
+            xy = np.full((len(labels), n_views, 2), np.nan)
+            for i, label in enumerate(labels):
+                if label in self.labels:
+                    mine = self.track == self.labels.index(label)
+                    xy[i, self.view[mine]] = self.xy[mine]
+            return xy.mean(axis=0)
+
+        eyes, mouth = centre(("right_eye_inner", "left_eye_inner")), centre(("mouth_right", "mouth_left"))
+        axis = mouth[self.view] - eyes[self.view]
+        along = np.einsum("kj,kj->k", self.xy - eyes[self.view], axis) / np.einsum("kj,kj->k", axis, axis)
+        seen = np.isfinite(along)
+        total = np.bincount(self.track[seen], weights=along[seen], minlength=len(self.labels))
+        count = np.bincount(self.track[seen], minlength=len(self.labels))
+        unlabelled = np.array([label is None for label in self.labels])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            below = unlabelled & (count > 0) & (total / count > 0.5)
+        return below[order]
+
 
 # ---------------------------------------------------------------- public API
 def build_tracks(images: dict, features: Features, params: TrackParams = TrackParams()) -> Tracks:

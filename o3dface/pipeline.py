@@ -91,7 +91,8 @@ def reconstruct(images, features, generic: str | None = None, *,
     tracks = run("features", (params.features,), lambda: build_tracks(photos, clicks, params.features),
                  _describe_tracks)
     calibration = run("calibration", (params.calibration,),
-                      lambda: calibrate(tracks.observations(), _size(photos), params=params.calibration),
+                      lambda: calibrate(tracks.observations(), _size(photos), params=params.calibration,
+                                        suspect=tracks.expression_tracks()),
                       lambda c: f"K f={c.K[0, 0]:.1f} px (from the {c.report.focal_source}), RMSE {c.rmse:.2f} px, "
                                 f"{c.report.n_points} points")
     cameras = calibrated_cameras(calibration, tracks.views, _size(photos))

@@ -58,7 +58,10 @@ class TrackingParams:
     Gaussian of `denoise_px`: under sensor noise of 2.5 grey levels the sample gives 5,190
     tracks of 4.3 views, against 1,720 of 3.9 (weak skin texture fails the NCC test in
     the noise); clean renders (noise 0.3) are left as they are: smoothing them cost 7
-    views of 512² over ±30° their focal length."""
+    views of 512² over ±30° their focal length. static_px: a track whose sightings all lie
+    within this distance of its first while the S1 clicks of those views moved at least
+    ten times as far is the room behind the head (a fixed camera sees the background
+    still), not the face; measured on ict:1 under the photo preset: 184 of 4,500 tracks."""
     max_corners: int = 4000
     quality: float = 1e-4
     min_distance_px: float = 4.0
@@ -81,12 +84,13 @@ class TrackingParams:
     contrast_px: float = 8.0
     denoise_above: float = 1.0
     denoise_px: float = 1.0
+    static_px: float = 2.0
 
     def check(self) -> None:
         if (self.max_corners < 1 or self.window_px < 5 or self.levels < 0 or self.patch_px < 3
                 or self.neighbours < 2 or self.refine_neighbours < 3 or self.refine_iterations < 1 or min(
                     self.max_back_px, self.band_px, self.min_distance_px, self.weight_sigma, self.max_refine_px,
-                    self.contrast_px, self.denoise_px) <= 0):
+                    self.contrast_px, self.denoise_px, self.static_px) <= 0):
             raise InputError("TrackingParams", "max_corners >= 1, window_px >= 5, levels >= 0, "
                                                "patch_px >= 3, neighbours >= 2, refine_neighbours >= 3, "
                                                "refine_iterations >= 1 and positive distances are required")
@@ -96,12 +100,14 @@ class TrackingParams:
 class TrackingReport:
     """S2 counts: `seeded` new corners per view; per step (from view a to b, in the order
     taken) `steps` (a, b), `followed` points tracked into b and `kept` those that passed
-    every check; `tracks_by_length` {views seen: tracks}."""
+    every check; `tracks_by_length` {views seen: tracks}; `static` tracks dropped as the
+    still background."""
     seeded: list
     steps: list
     followed: list
     kept: list
     tracks_by_length: dict
+    static: int = 0
 
 
 def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParams(), *,
@@ -142,11 +148,33 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
         positions = np.concatenate([positions, new])
         seeds = np.concatenate([seeds, np.full(len(new), view)])
     positions = _refine_to_seed(positions, seeds, images, params, scale)
+    static = static_tracks(positions, s1_xy, params.static_px * scale)
+    positions, strength = positions[~static], strength[~static]
     seen = np.isfinite(positions[:, :, 0]).sum(axis=1)
     positions = positions[np.argsort(-np.where(seen >= 2, strength, -np.inf), kind="stable")[:int((seen >= 2).sum())]]
     lengths, counts = np.unique(seen[seen >= 2], return_counts=True)
     return positions, TrackingReport(seeded, steps, followed, kept,
-                                     dict(zip(lengths.tolist(), counts.tolist())))
+                                     dict(zip(lengths.tolist(), counts.tolist())), int(static.sum()))
+
+
+def static_tracks(positions: np.ndarray, s1_xy: list, still_px: float) -> np.ndarray:
+    """(n_tracks,) bool: tracks (positions (n_tracks, n_views, 2) pixels, NaN: unseen)
+    seen twice or more whose sightings all lie within `still_px` of their first while the
+    S1 points ({label: (2,)} per view) moved at least ten times as far between that first
+    view and each other (median over the labels): the still room behind a turning head."""
+    n_views = positions.shape[1]
+    moved = np.zeros((n_views, n_views))
+    for a in range(n_views):  # a few views: one small median per pair
+        for b in range(n_views):
+            xa, xb = shared_clicks(s1_xy[a], s1_xy[b])
+            moved[a, b] = np.median(np.linalg.norm(xb - xa, axis=1)) if len(xa) else 0.0
+    seen = np.isfinite(positions[:, :, 0])
+    rows = np.arange(len(positions))
+    first = np.argmax(seen, axis=1)
+    shift = np.where(seen, np.linalg.norm(positions - positions[rows, first][:, None], axis=2), 0.0)
+    head = np.where(seen, moved[first], np.inf)
+    head[rows, first] = np.inf
+    return (seen.sum(axis=1) >= 2) & (shift.max(axis=1) <= still_px) & (head.min(axis=1) >= 10 * still_px)
 
 
 # ---------------------------------------------------------------- shared S2 primitives

@@ -30,10 +30,12 @@ class BundleParams:
     """free_principal_point: estimate it (else held at the image centre, the a priori
     assumption); hold_focal: keep the focal length as given (known from the user or
     chosen by a sweep; its standard deviation is then NaN); max_evaluations: Levenberg-Marquardt steps tried; tolerance: stop
-    when a step lowers the cost by less than this fraction."""
+    when a step lowers the cost by less than this fraction. From a self-calibration 13 %
+    off (the sample under the photo preset), the cost falls slowly along the focal-depth
+    valley: 170 steps took it to 1.2 %, where 50 left it several per cent off."""
     free_principal_point: bool = False
     hold_focal: bool = False
-    max_evaluations: int = 50
+    max_evaluations: int = 200
     tolerance: float = 1e-10
 
 

@@ -56,7 +56,10 @@ class CalibrationParams:
     about the best) scored by the reprojection RMSE of a bundle adjustment holding it.
     The sweep is off by default: where the views leave the focal length loose, the RMSE
     is nearly flat along it too (measured on photo-like captures of the sample: 42-45 %
-    off at 0.4 px RMSE), so a known focal length is the better remedy."""
+    off at 0.4 px RMSE), so a known focal length is the better remedy.
+    suspect_ratio: tracks named `suspect` (that may move with the face's expression) that
+    the calibration first leaves out rejoin its last bundle adjustment when their median
+    reprojection error is within this factor of the others' (a rigid head)."""
     projective: ProjectiveParams = ProjectiveParams()
     selfcalib: SelfCalibParams = SelfCalibParams()
     bundle: BundleParams = BundleParams()
@@ -75,6 +78,7 @@ class CalibrationParams:
     sweep_fov_deg: tuple[float, float] = (20.0, 75.0)
     outlier_sigmas: float = 4.0
     min_outlier_px: float = 0.5
+    suspect_ratio: float = 1.5
 
 
 @dataclass(frozen=True)
@@ -95,6 +99,7 @@ class CalibrationReport:
     intrinsic_std_px: np.ndarray
     max_rotation_deg: float
     focal_source: str = "self-calibration"
+    n_held_out: int = 0
     timings: dict = field(default_factory=dict)
 
 
@@ -115,15 +120,29 @@ class Calibration:
 
 
 def calibrate(observations: Observations, image_size: tuple[int, int], *,
-              params: CalibrationParams = CalibrationParams()) -> Calibration:
+              params: CalibrationParams = CalibrationParams(), suspect: np.ndarray | None = None) -> Calibration:
     """Self-calibrate cameras with one shared K and reconstruct the tracks' 3D points.
 
     observations: pixel sightings (see `Observations.from_arrays`); image_size (w, h)
-    pixels. Raises `DegenerateInputError` for too few views or points, collinear or
+    pixels; suspect: (n_tracks,) bool, tracks that may not be rigid with the rest (the
+    mouth and jaw of a talking subject): kept out of the bundle adjustments, and
+    triangulated with the cameras found, unless their errors then match the others'
+    (`suspect_ratio`); when the others alone cannot be calibrated, every track is used.
+    Measured on ict:1 under the photo preset: below the midpoint from
+    the eyes to the mouth, 54 % of the tracks are over 3 px from the true cameras' rays,
+    above it none. Raises `DegenerateInputError` for too few views or points, collinear or
     coplanar points, or too little rotation; `InputError` for malformed input."""
     _check_counts(observations, params)
+    suspect = np.zeros(observations.n_tracks, bool) if suspect is None else np.asarray(suspect, bool)
+    if suspect.shape != (observations.n_tracks,):
+        raise InputError("suspect", f"expected ({observations.n_tracks},) bools, one per track, got {suspect.shape}")
     try:
-        return _calibrate(observations, image_size, params)
+        try:
+            return _calibrate(observations, image_size, params, suspect)
+        except DegenerateInputError:
+            if not suspect.any():
+                raise
+            return _calibrate(observations, image_size, params, np.zeros_like(suspect))  # all tracks, as a start
     except np.linalg.LinAlgError as error:
         raise DegenerateInputError("observations", f"a singular system in the calibration ({error}): the "
                                    "views do not determine the cameras (too few points shared between "
@@ -131,11 +150,15 @@ def calibrate(observations: Observations, image_size: tuple[int, int], *,
                                    ) from None
 
 
-def _calibrate(observations: Observations, image_size, params: CalibrationParams) -> Calibration:
+def _calibrate(observations: Observations, image_size, params: CalibrationParams, suspect: np.ndarray) -> Calibration:
     timings, clock = {}, time.perf_counter()
     frame = ImageFrame.of(image_size)
     every = observations.with_xy(frame.normalise(observations.xy))
-    core = _first_tracks(every, params.max_tracks)
+    trusted = ~suspect
+    if _first_tracks(every.select(trusted[every.track]), params.max_tracks).sum() < 4 * params.projective.min_common:
+        trusted[:] = True  # too few trusted tracks to calibrate on: take every track
+    core = _first_tracks(every.select(trusted[every.track]), params.max_tracks)
+    core = np.pad(core, (0, every.n_tracks - len(core)))
     on_core = core[every.track]
     obs = Observations(every.view[on_core], (np.cumsum(core) - 1)[every.track[on_core]], every.xy[on_core])
     projective = reconstruct_projective(obs, frame.scale, params.projective)
@@ -173,18 +196,22 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
     threshold = _outlier_threshold(result.errors, params) / frame.scale
     points, all_inliers, errors = _all_points(result, every, core, on_core, inliers, threshold)
     timings["triangulation"], clock = time.perf_counter() - clock, time.perf_counter()
+    if not trusted.all() and _rigid(errors, trusted[every.track], params.suspect_ratio):
+        trusted[:] = True
     if params.refine_all and not core.all():
-        result = bundle_adjust(result.K, result.R, result.t, points, every.select(all_inliers),
-                               reference, frame.scale, replace(params.bundle, hold_focal=held))
+        result = bundle_adjust(result.K, result.R, result.t, np.where(trusted[:, None], points, np.nan),
+                               every.select(all_inliers), reference, frame.scale, replace(params.bundle, hold_focal=held))
         _check_result(result, frame, params, metric.K[0, 0] * frame.scale, held)
-        points, all_inliers, errors = _all_points(result, every, np.ones(every.n_tracks, bool),
-                                                  np.ones(len(every.view), bool), all_inliers, threshold)
+        result = replace(result, points=result.points[trusted])
+        on_trusted = trusted[every.track]
+        points, all_inliers, errors = _all_points(result, every, trusted, on_trusted, all_inliers[on_trusted], threshold)
         timings["bundle_all"] = time.perf_counter() - clock
     report = CalibrationReport(
         observations.n_views, observations.n_tracks, int(np.isfinite(points[:, 0]).sum()),
         len(every.view), int(all_inliers.sum()), projective.reference_pair, projective.rmse * frame.scale,
         metric.residual, metric.singular_values / metric.singular_values[0],
-        metric.K[0, 0] * frame.scale, result.intrinsic_std_px, max_relative_rotation_deg(metric.R), source, timings)
+        metric.K[0, 0] * frame.scale, result.intrinsic_std_px, max_relative_rotation_deg(metric.R), source,
+        int((~trusted).sum()), timings)
     return Calibration(frame.matrix @ result.K, result.R, result.t, points,
                        _point_errors(every.track[all_inliers], errors[all_inliers] * frame.scale, len(points)),
                        all_inliers, result.rmse, report)
@@ -287,6 +314,15 @@ def _check_result(result, frame: ImageFrame, params: CalibrationParams, selfcali
                                    f"{selfcalib_focal:.0f} px (self-calibration) to {focal:.0f} px "
                                    f"({100 * move:+.0f}%): the views do not pin it down (too little "
                                    "rotation or too small images)")
+
+
+def _rigid(errors: np.ndarray, trusted: np.ndarray, ratio: float) -> bool:
+    """Whether the sightings' errors (k,) (NaN: no point) of the untrusted tracks (trusted
+    (k,) False) have a median within `ratio` of the trusted ones'."""
+    seen = np.isfinite(errors)
+    if not (seen & ~trusted).any():
+        return True
+    return bool(np.median(errors[seen & ~trusted]) <= ratio * np.median(errors[seen & trusted]))
 
 
 def _first_tracks(obs: Observations, limit: int) -> np.ndarray:
