@@ -39,6 +39,8 @@ class CalibrationParams:
     the robust noise level (from the median error), and at least min_outlier_px: a
     few wrong sightings a few pixels off, left in, shift the cameras against the points
     (measured on the sample: the head 0.02 units out of place behind the cameras' arc).
+    At 4σ the noisy tail of weak-texture tracks went too: on the sample under the photo
+    preset, 2.4 % focal error at 4σ, 0.5 % at 8σ.
     max_tracks: the calibration uses the first tracks, up to this many (number them in
     the order you trust them: `features.Tracks` puts S1 first, then S2 strongest corner
     first); the others are triangulated with its cameras afterwards. The bundle
@@ -76,7 +78,7 @@ class CalibrationParams:
     focal_source: str = "user"
     focal_sweep: bool = False
     sweep_fov_deg: tuple[float, float] = (20.0, 75.0)
-    outlier_sigmas: float = 4.0
+    outlier_sigmas: float = 8.0
     min_outlier_px: float = 0.5
     suspect_ratio: float = 1.5
 
