@@ -20,7 +20,7 @@ from typing import Callable
 import numpy as np
 import open3d as o3d
 
-from .calib.calibrate import CalibrationParams, calibrate
+from .calib.calibrate import CalibrationParams, calibrate, triangulate_tracks
 from .calib.observations import Observations
 from .deform import DeformParams, deform
 from .errors import DegenerateInputError, InputError
@@ -33,6 +33,9 @@ from .io import Cameras, Features, View, read_features, read_images
 from .texture import TextureParams, cylindrical_texture
 from .transforms import Similarity
 
+#: Pixels: a labelled point the calibration left out is triangulated from its sightings
+#: within this distance (a wrong click is 10-30 px off; a talking mouth's corner a few).
+S1_REFILL_PX = 8.0
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 STAGES = ("features", "calibration", "deformation", "texture")
 OUTPUT_NAMES = ("head.obj", "head.mtl", "head_texture.png", "head.ply", "head.glb", "cameras.json",
@@ -170,7 +173,10 @@ def calibrated_cameras(calibration, views: list[str], size) -> Cameras:
 def _points(calibration, tracks, max_error_px: float) -> tuple[dict[str, np.ndarray], np.ndarray, Observations]:
     """S1 label -> (3,) and S2 (n, 3) from the calibrated tracks, S2 filtered by error, and
     the inlying sightings of those points (track: index into S1 then S2)."""
-    X, err = calibration.points, calibration.point_errors
+    X, err = calibration.points.copy(), calibration.point_errors
+    lost = np.array([label is not None for label in tracks.labels]) & ~np.isfinite(X).all(axis=1)
+    if lost.any():  # labels the bundle adjustment's outlier rounds dropped (a talking mouth)
+        X[lost] = triangulate_tracks(calibration, tracks.observations(), lost, S1_REFILL_PX)[lost]
     ok = np.isfinite(X).all(axis=1)
     s1 = {label: X[i] for i, label in enumerate(tracks.labels) if label is not None and ok[i]}
     unlabelled = np.array([label is None for label in tracks.labels])

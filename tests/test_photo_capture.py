@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from o3dface.calib.calibrate import calibrate
+from o3dface.calib.calibrate import calibrate, triangulate_tracks
 from o3dface.calib.observations import Observations
 from o3dface.calib.simulate import SceneParams, make_scene
 from o3dface.errors import InputError
@@ -84,3 +84,16 @@ def test_a_suspect_mask_of_the_wrong_length_is_an_input_error():
     scene = make_scene(SceneParams(n_points=100))
     with pytest.raises(InputError, match="suspect"):
         calibrate(scene.observations, scene.image_size, suspect=np.zeros(3, bool))
+
+
+def test_tracks_left_out_are_triangulated_with_the_cameras_a_wrong_sighting_dropped():
+    scene = make_scene(SceneParams(n_points=150, noise_px=0.2), seed=3)
+    obs = scene.observations
+    calibration = calibrate(obs, scene.image_size)
+    which = np.zeros(obs.n_tracks, bool)
+    which[:5] = True
+    xy = obs.xy.copy()
+    xy[np.flatnonzero(obs.track == 0)[0]] += 20.0                   # one wrong click on track 0
+    points = triangulate_tracks(calibration, obs.with_xy(xy), which, 8.0)
+    assert np.isnan(points[~which]).all()
+    np.testing.assert_allclose(points[which], calibration.points[which], atol=2e-3 * np.abs(calibration.points).max())

@@ -219,6 +219,26 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
                        all_inliers, result.rmse, report)
 
 
+def triangulate_tracks(calibration: Calibration, observations: Observations, which: np.ndarray,
+                       threshold_px: float) -> np.ndarray:
+    """(n_tracks, 3) points of the tracks `which` ((n_tracks,) bool) from all their pixel
+    sightings with the calibration's cameras (a robust linear triangulation dropping the
+    sightings beyond `threshold_px`; NaN where fewer than two remain or a point lies
+    behind a camera), for tracks the calibration needs but left out: a labelled point
+    that moves with the face's expression (a talking mouth's corners) is not rigid
+    enough for the bundle adjustment's outlier rounds, yet the deformation needs it."""
+    P = calibration.K @ np.concatenate([calibration.R, calibration.t[:, :, None]], axis=2)
+    chosen = observations.select(which[observations.track])
+    points = np.full((len(which), 3), np.nan)
+    if len(chosen.view):
+        X, inliers = triangulate_robust(P, chosen, threshold_px)
+        points[:len(X)] = X[:, :3] / X[:, 3:]
+        depth = np.einsum("kj,kj->k", P[chosen.view, 2, :3], points[chosen.track]) + P[chosen.view, 2, 3]
+        points[np.unique(chosen.track[inliers & ~(depth > 0)])] = np.nan
+        points[np.bincount(chosen.track[inliers], minlength=len(which)) < 2] = np.nan
+    return np.where(which[:, None], points, np.nan)
+
+
 def max_relative_rotation_deg(R: np.ndarray) -> float:
     """Largest rotation angle (degrees) between two of the (n,3,3) rotations R."""
     cos = (np.einsum("aij,bij->ab", R, R) - 1) / 2
