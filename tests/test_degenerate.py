@@ -71,14 +71,21 @@ def test_a_focal_length_the_bundle_adjustment_moves_is_refused_or_swept():
     assert swept.K[0, 0] == pytest.approx(scene.K[0, 0], rel=0.03)
 
 
-def test_a_view_that_too_few_points_reach_is_refused_not_a_linalg_traceback():
-    """A view seeing 7 of the 300 points left its bundle adjustment singular
-    (numpy.linalg.LinAlgError escaped calibrate); it is a DegenerateInputError now."""
-    from o3dface.calib.simulate import SceneParams, make_scene
+def test_a_view_that_few_points_reach_is_calibrated_or_refused_not_a_linalg_traceback():
+    """A view seeing 7 of the 300 points once left its bundle adjustment singular
+    (numpy.linalg.LinAlgError escaped calibrate); with the resection refined on the
+    reprojection error it is calibrated, and with 5 points it is refused."""
+    from o3dface.calib.simulate import SceneParams, make_scene, rotation_error_deg
     scene = make_scene(SceneParams(noise_px=0.3))
     obs = scene.observations
-    keep = np.ones(len(obs.view), bool)
-    keep[np.flatnonzero(obs.view == 8)[7:]] = False
-    starved = Observations.from_arrays(obs.view[keep], obs.track[keep], obs.xy[keep])
-    with pytest.raises(DegenerateInputError, match="singular"):
-        calibrate(starved, scene.image_size)
+
+    def starved(n):
+        keep = np.ones(len(obs.view), bool)
+        keep[np.flatnonzero(obs.view == 8)[n:]] = False
+        return Observations.from_arrays(obs.view[keep], obs.track[keep], obs.xy[keep])
+
+    calibration = calibrate(starved(7), scene.image_size)
+    assert calibration.K[0, 0] == pytest.approx(scene.K[0, 0], rel=0.01)
+    assert rotation_error_deg(calibration.R, scene.R) < 1.0
+    with pytest.raises(DegenerateInputError):
+        calibrate(starved(5), scene.image_size)
