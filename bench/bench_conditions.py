@@ -70,18 +70,24 @@ def measure(subject, params: SynthParams) -> dict:
     with tempfile.TemporaryDirectory(prefix="o3dface-bench-") as tmp:
         folder = Path(tmp) / "ds"
         make_dataset(subject, folder, params)
-        start = time.perf_counter()
-        try:
-            result = reconstruct(folder / "images", folder / "features.json", progress=lambda m: None)
-        except Exception as e:  # a failure is a result here
-            return {"status": f"{type(e).__name__}: {e}"[:160], "rms": None, "focal_err_pct": None,
-                    "s2": None, "seconds": time.perf_counter() - start}
-        seconds = time.perf_counter() - start
-        truth = read_cameras(folder / "cameras.json")
-        rms = camera_aligned_face_rms(result.mesh, result.cameras, truth, read_mesh(folder / "scan.ply"),
-                                      read_landmarks(folder / "landmarks.json"))
-        focal = float(100 * abs(result.cameras.K[0, 0] / truth.K[0, 0] - 1))
-        return {"status": "ok", "rms": rms, "focal_err_pct": focal, "s2": len(result.s2), "seconds": seconds}
+        return measure_dataset(folder)
+
+
+def measure_dataset(folder: Path) -> dict:
+    """Reconstruct a synthetic dataset (`o3dface synth`'s folder) and measure it against
+    its ground truth; a run that raises gives its error as the row's status."""
+    start = time.perf_counter()
+    try:
+        result = reconstruct(folder / "images", folder / "features.json", progress=lambda m: None)
+    except Exception as e:  # a failure is a result here
+        return {"status": f"{type(e).__name__}: {e}"[:160], "rms": None, "focal_err_pct": None,
+                "s2": None, "seconds": time.perf_counter() - start}
+    seconds = time.perf_counter() - start
+    truth = read_cameras(folder / "cameras.json")
+    rms = camera_aligned_face_rms(result.mesh, result.cameras, truth, read_mesh(folder / "scan.ply"),
+                                  read_landmarks(folder / "landmarks.json"))
+    focal = float(100 * abs(result.cameras.K[0, 0] / truth.K[0, 0] - 1))
+    return {"status": "ok", "rms": rms, "focal_err_pct": focal, "s2": len(result.s2), "seconds": seconds}
 
 
 def camera_aligned_face_rms(model: o3d.geometry.TriangleMesh, estimated: Cameras, truth: Cameras,

@@ -21,6 +21,7 @@ import numpy as np
 import open3d as o3d
 
 from .calib.calibrate import CalibrationParams, calibrate
+from .calib.labelled import LabelledParams, triangulate_labelled
 from .calib.observations import Observations
 from .deform import DeformParams, deform
 from .errors import DegenerateInputError, InputError
@@ -42,7 +43,8 @@ OUTPUT_NAMES = ("head.obj", "head.mtl", "head_texture.png", "head.ply", "head.gl
 @dataclass(frozen=True)
 class ReconstructParams:
     """generic: "coarse", "dense" or a mesh path; max_point_error_px: S2 points whose
-    reprojection error exceeds it are left out of the deformation. With S2 matched
+    reprojection error exceeds it are left out of the deformation; labelled: how S1 is
+    triangulated from the calibrated cameras (`calib.labelled`). With S2 matched
     (`features.s2 = "match"`), the corners are sought in the S1 hull grown by 0.45 (up
     onto the forehead and out to the face's sides) down to 3e-4 x the strongest
     response (low-texture skin); S2 tracking's own defaults reach further."""
@@ -53,6 +55,7 @@ class ReconstructParams:
     deform: DeformParams = field(default_factory=DeformParams)
     texture: TextureParams = field(default_factory=TextureParams)
     max_point_error_px: float = 2.0
+    labelled: LabelledParams = LabelledParams()
 
 
 @dataclass
@@ -95,8 +98,8 @@ def reconstruct(images, features, generic: str | None = None, *,
                       lambda c: f"K f={c.K[0, 0]:.1f} px (from the {c.report.focal_source}), RMSE {c.rmse:.2f} px, "
                                 f"{c.report.n_points} points")
     cameras = calibrated_cameras(calibration, tracks.views, _size(photos))
-    s1, s2, sightings = _points(calibration, tracks, params.max_point_error_px)
-    deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px),
+    s1, s2, sightings = _points(calibration, tracks, _size(photos), params)
+    deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px, params.labelled),
                    lambda: _deform(generic_head, s1, s2, params.deform), _describe_deformation)
     vertices, triangles, deform_report = deformed
     mesh = make_mesh(vertices, triangles)
@@ -166,21 +169,25 @@ def calibrated_cameras(calibration, views: list[str], size) -> Cameras:
     return Cameras(size, calibration.K, {v: View(calibration.R[i], calibration.t[i]) for i, v in enumerate(views)}, extra)
 
 
-def _points(calibration, tracks, max_error_px: float) -> tuple[dict[str, np.ndarray], np.ndarray, Observations]:
-    """S1 label -> (3,) and S2 (n, 3) from the calibrated tracks, S2 filtered by error, and
+def _points(calibration, tracks, size, params: ReconstructParams
+            ) -> tuple[dict[str, np.ndarray], np.ndarray, Observations]:
+    """S1 label -> (3,) triangulated from the calibrated cameras with the clicks' own
+    threshold (`calib.labelled`), S2 (n, 3) from the calibration filtered by error, and
     the inlying sightings of those points (track: index into S1 then S2)."""
     X, err = calibration.points, calibration.point_errors
-    ok = np.isfinite(X).all(axis=1)
-    s1 = {label: X[i] for i, label in enumerate(tracks.labels) if label is not None and ok[i]}
-    unlabelled = np.array([label is None for label in tracks.labels])
-    keep = unlabelled & ok & (np.nan_to_num(err, nan=np.inf) <= max_error_px)
+    seen = tracks.observations()
+    names = [label for label in tracks.labels if label is not None]
+    labelled = triangulate_labelled(calibration.K, calibration.R, calibration.t, seen, len(names), size,
+                                    params.labelled)
+    found = np.isfinite(labelled.points[:, 0])
+    s1 = {label: labelled.points[i] for i, label in enumerate(names) if found[i]}
+    unlabelled = np.arange(len(X)) >= len(names)
+    keep = unlabelled & np.isfinite(X).all(axis=1) & (np.nan_to_num(err, nan=np.inf) <= params.max_point_error_px)
     if len(s1) < 4:
         raise DegenerateInputError("features", f"only {len(s1)} labelled points were reconstructed; need 4")
-    labelled = np.array([label is not None for label in tracks.labels]) & ok
     index = np.full(len(X), -1)
-    index[labelled], index[keep] = np.arange(len(s1)), len(s1) + np.arange(int(keep.sum()))
-    seen = tracks.observations()
-    used = calibration.inliers & (index[seen.track] >= 0)
+    index[np.flatnonzero(found)], index[keep] = np.arange(len(s1)), len(s1) + np.arange(int(keep.sum()))
+    used = np.where(seen.track < len(names), labelled.inliers, calibration.inliers) & (index[seen.track] >= 0)
     return s1, X[keep], Observations(seen.view[used], index[seen.track[used]], seen.xy[used])
 
 

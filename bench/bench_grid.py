@@ -1,0 +1,137 @@
+"""The reconstruction over a grid of captures, one factor at a time around the standard
+one (9 views over +-40 degrees, 1024x1024, 0.5 px click noise, camera at eye level):
+image size, click noise (and a few gross misclicks), camera elevation, number of views
+and their spread. Per capture, subject and seed: `o3dface synth`, `reconstruct` from the
+images and clicks, and the camera-aligned face RMS and focal error of
+`bench_conditions.measure_dataset` (a run that raises is a row too, its message the
+status); for the subjects of O3DFACE_BENCH_COLMAP, pycolmap's focal error on the same
+images. After the rows, a summary per capture against its goal (printed, and written to
+bench/results/grid_summary.json): RMS median <= 0.006 and max <= 0.010 at 1024x1024 and
+above with clicks within 2 px, max <= 0.010 for the harder captures; focal error median
+<= 0.5 %.
+
+Environment: O3DFACE_BENCH_SUBJECTS (default the sample and ict:100..119, identities no
+setting was tuned on), O3DFACE_BENCH_SEEDS (default 1), O3DFACE_BENCH_CAPTURES (names
+below; default all), O3DFACE_BENCH_COLMAP (subjects that also get a pycolmap run;
+default none), O3DFACE_BENCH_WORKERS (processes, default 2). Datasets are kept in
+bench/out/grid/ and reused.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from bench.bench_conditions import measure_dataset
+from o3dface.capture.conditions import conditions_from
+from o3dface.synth import SynthParams, load_subject, make_dataset
+
+TITLE = "Reconstruction over a grid of captures, one factor at a time (camera-aligned face RMS, focal error)"
+HERE = Path(__file__).resolve().parent
+OUT = HERE / "out" / "grid"
+STANDARD = {"views": 9, "yaw_deg": 40.0, "size": (1024, 1024), "noise_px": 0.5, "pitch_deg": 0.0}
+# name -> (changes to the standard capture, click outliers, goal: largest RMS median, largest RMS)
+CAPTURES: dict[str, tuple[dict, int, tuple[float, float]]] = {
+    "standard": ({}, 0, (0.006, 0.010)),
+    "640x480": ({"size": (640, 480)}, 0, (0.010, 0.010)),
+    "768x768": ({"size": (768, 768)}, 0, (0.010, 0.010)),
+    "2048x2048": ({"size": (2048, 2048)}, 0, (0.006, 0.010)),
+    "clicks_1px": ({"noise_px": 1.0}, 0, (0.006, 0.010)),
+    "clicks_2px": ({"noise_px": 2.0}, 0, (0.006, 0.010)),
+    "clicks_3px": ({"noise_px": 3.0}, 0, (0.010, 0.010)),
+    "misclicks_3": ({}, 3, (0.006, 0.010)),
+    "pitch_10": ({"pitch_deg": 10.0}, 0, (0.006, 0.010)),
+    "pitch_20": ({"pitch_deg": 20.0}, 0, (0.010, 0.010)),
+    "views_5x30": ({"views": 5, "yaw_deg": 30.0}, 0, (0.010, 0.010)),
+    "views_7x25": ({"views": 7, "yaw_deg": 25.0}, 0, (0.006, 0.010)),
+    "views_9x60": ({"yaw_deg": 60.0}, 0, (0.006, 0.010)),
+}
+FOCAL_GOAL_PCT = 0.5
+DEFAULT_SUBJECTS = " ".join(["sample"] + [f"ict:{k}" for k in range(100, 120)])
+
+
+def run() -> list[dict]:
+    subjects = os.environ.get("O3DFACE_BENCH_SUBJECTS", DEFAULT_SUBJECTS).split()
+    seeds = range(int(os.environ.get("O3DFACE_BENCH_SEEDS", "1")))
+    names = os.environ.get("O3DFACE_BENCH_CAPTURES", " ".join(CAPTURES)).split()
+    colmap = set(os.environ.get("O3DFACE_BENCH_COLMAP", "").split())
+    jobs = [(name, spec, seed, spec in colmap) for name in names for spec in subjects for seed in seeds]
+    jobs.sort(key=lambda job: -np.prod(capture_params(job[0], job[2]).size))  # the slowest first
+    workers = int(os.environ.get("O3DFACE_BENCH_WORKERS", "2"))
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        rows = []
+        for row in pool.map(run_one, jobs):
+            rows.append(row)
+            print(row, flush=True)
+    order = {name: i for i, name in enumerate(CAPTURES)}
+    rows.sort(key=lambda r: (order[r["capture"]], subjects.index(r["subject"]), r["seed"]))
+    summary = summarise(rows)
+    from bench.__main__ import machine, table
+    print("\n## Summary per capture\n" + table(summary))
+    target = HERE / "results" / "grid_summary.json"
+    target.parent.mkdir(exist_ok=True)
+    tmp = target.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps({"title": TITLE + ": summary", "machine": machine(), "rows": summary}, indent=1) + "\n")
+    tmp.replace(target)
+    return rows
+
+
+def capture_params(name: str, seed: int) -> SynthParams:
+    """The synth parameters of capture `name` (see CAPTURES) with `seed`."""
+    changes, outliers, _ = CAPTURES[name]
+    return SynthParams(**{**STANDARD, **changes}, seed=seed, capture=conditions_from(click_outliers=outliers))
+
+
+def run_one(job: tuple[str, str, int, bool]) -> dict:
+    """One row: synthesise (or reuse) the dataset, reconstruct and measure it."""
+    name, spec, seed, with_colmap = job
+    folder = OUT / name / f"{spec.replace(':', '')}_seed{seed}"
+    if not (folder / "scan.ply").is_file():
+        make_dataset(load_subject(spec), folder, capture_params(name, seed))
+    row = {"capture": name, "subject": spec, "seed": seed, **measure_dataset(folder)}
+    row["colmap_focal_err_pct"] = colmap_focal_error(folder) if with_colmap else None
+    return row
+
+
+def colmap_focal_error(folder: Path) -> float | None:
+    """pycolmap's focal error (%) on the dataset's images, None when it fails."""
+    from o3dface.calib.colmap import ColmapParams, colmap_calibrate, compare
+    from o3dface.io import read_cameras
+    truth = read_cameras(folder / "cameras.json")
+    try:
+        result = colmap_calibrate(folder / "images", sorted(truth.views), params=ColmapParams())
+    except Exception as e:  # pycolmap's failure is a figure here
+        print(f"pycolmap failed on {folder}: {e}", flush=True)
+        return None
+    return float(abs(compare(truth, result.cameras).focal_diff_pct))
+
+
+def summarise(rows: list[dict]) -> list[dict]:
+    """Per capture: runs, failures (first message), RMS and focal error median and max,
+    S2 median, seconds median, pycolmap's focal error median, and whether it meets its goal."""
+    out = []
+    for name, (_, _, (median_goal, max_goal)) in CAPTURES.items():
+        mine = [r for r in rows if r["capture"] == name]
+        if not mine:
+            continue
+        ok = [r for r in mine if r["status"] == "ok"]
+        rms = np.array([r["rms"] for r in ok])
+        focal = np.array([r["focal_err_pct"] for r in ok])
+        colmap = [r["colmap_focal_err_pct"] for r in mine if r["colmap_focal_err_pct"] is not None]
+        stat = lambda values, f: float(f(values)) if len(values) else None
+        meets = (len(ok) == len(mine) and float(np.median(rms)) <= median_goal and float(rms.max()) <= max_goal
+                 and float(np.median(focal)) <= FOCAL_GOAL_PCT)
+        failed = [r for r in mine if r["status"] != "ok"]
+        out.append({"capture": name, "runs": len(mine), "failed": len(failed),
+                    "rms_median": stat(rms, np.median), "rms_max": stat(rms, np.max),
+                    "focal_median_pct": stat(focal, np.median), "focal_max_pct": stat(focal, np.max),
+                    "colmap_focal_median_pct": stat(colmap, np.median), "s2_median": stat([r["s2"] for r in ok], np.median),
+                    "seconds_median": stat([r["seconds"] for r in ok], np.median),
+                    "goal": f"median<={median_goal:g}, max<={max_goal:g}", "meets": meets,
+                    "first_failure": f"{failed[0]['subject']}: {failed[0]['status']}" if failed else ""})
+    return out
