@@ -90,6 +90,38 @@ def tile_sheet(tiles: list[np.ndarray], labels: list[str], path: Path, tile: int
     return write_image(path, sheet, protect)
 
 
+def table_heat_map(values: np.ndarray, row_names: list[str], column_names: list[str], vmax: float,
+                   path: Path, title: str = "", cell=(44, 22), protect=()) -> Path:
+    """A (rows, columns) table of figures as coloured cells (turbo, 0 .. vmax, clipped),
+    each with its value x 1000 (white on dark cells); NaN cells (a run that failed or is missing) grey with
+    "x"; row names on the left, column names above, a colour bar below; written as PNG."""
+    values = np.asarray(values, float)
+    if values.shape != (len(row_names), len(column_names)):
+        raise ValueError(f"values {values.shape} do not match {len(row_names)} rows x {len(column_names)} columns")
+    cw, ch = cell
+    left, top = 12 + 8 * max(len(n) for n in row_names), 40 if title else 24
+    width = max(left + cw * len(column_names) + 8, 320)
+    grid = np.ones((top + ch * len(row_names) + 4, width, 3))
+    colours = _colour_map(np.nan_to_num(values, nan=0.0).ravel() / vmax).reshape(*values.shape, 3)
+    colours[np.isnan(values)] = 0.75
+    cells = np.repeat(np.repeat(colours, ch, axis=0), cw, axis=1)
+    grid[top:top + cells.shape[0], left:left + cells.shape[1]] = cells
+    image = (grid * 255).astype(np.uint8)
+    text = lambda s, x, y, size=0.4, ink=(0, 0, 0): cv2.putText(image, s, (x, y), cv2.FONT_HERSHEY_SIMPLEX, size,
+                                                                ink, 1, cv2.LINE_AA)
+    dark = colours @ np.array([0.3, 0.59, 0.11]) < 0.45
+    if title:
+        text(title, 6, 16, 0.45)
+    for j, name in enumerate(column_names):
+        text(name, left + j * cw + 3, top - 6, 0.35)
+    for i, name in enumerate(row_names):
+        text(name, 4, top + i * ch + ch - 7)
+        for j, value in enumerate(values[i]):
+            text("x" if np.isnan(value) else f"{1000 * value:.1f}", left + j * cw + 5, top + i * ch + ch - 7, 0.35,
+                 (255, 255, 255) if dark[i, j] else (0, 0, 0))
+    return write_image(path, np.vstack([image / 255.0, _colour_bar(width, vmax)]), protect)
+
+
 def _within(mesh: o3d.geometry.TriangleMesh, centre: np.ndarray, radius: float) -> o3d.geometry.TriangleMesh:
     """A copy of `mesh` without the triangles that reach outside the sphere."""
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)

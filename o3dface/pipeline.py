@@ -162,7 +162,7 @@ def calibrated_cameras(calibration, views: list[str], size) -> Cameras:
     """A `Calibration` as the Cameras of cameras.json, views named `views` (index order)."""
     source = calibration.report.focal_source
     method = {"self-calibration": "self-calibration (absolute dual quadric, zero skew, unit aspect)",
-              "sweep": "focal length swept over fields of view (the views do not pin it down)"}.get(
+              "sweep": "focal length swept over fields of view, then adjusted where the views pin it down"}.get(
         source, f"focal length given ({source})")
     extra = {"method": f"{method} + bundle adjustment", "focal_source": source,
              "reprojection_rmse_px": float(calibration.rmse)}

@@ -152,8 +152,10 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
 # ---------------------------------------------------------------- shared S2 primitives
 def face_mask(shape: tuple, s1_xy: dict, margin: float) -> np.ndarray:
     """(h, w) uint8 mask: the convex hull of a view's S1 points {label: (2,)} grown by
-    `margin` x its size (empty with fewer than three points)."""
-    xy = np.array(list(s1_xy.values()), float).reshape(-1, 2)
+    `margin` x its size (empty with fewer than three points). A hidden chin (a camera
+    above eye level hides it) is put where the face's proportions place it
+    (`_completed_chin`), so the region does not shrink up off the forehead without it."""
+    xy = np.array(list(_completed_chin(s1_xy).values()), float).reshape(-1, 2)
     mask = np.zeros(shape, np.uint8)
     if len(xy) < 3:
         return mask
@@ -161,6 +163,21 @@ def face_mask(shape: tuple, s1_xy: dict, margin: float) -> np.ndarray:
     grown = centre + (xy - centre) * (1.0 + 2.0 * margin)
     hull = cv2.convexHull(np.round(grown).astype(np.int32))
     return cv2.fillConvexPoly(mask, hull, 255)
+
+
+CHIN_BELOW_MOUTH = 0.65  # the chin below the mouth, over the eye-to-mouth distance (sample 0.71, ICT 0.59-0.65)
+
+
+def _completed_chin(s1_xy: dict) -> dict:
+    """The S1 points of a view, with "chin" added below the mouth corners' midpoint by
+    CHIN_BELOW_MOUTH x the eye-to-mouth distance when it is missing and an eye corner
+    and a mouth corner are present."""
+    eyes = [s1_xy[k] for k in ("right_eye_outer", "right_eye_inner", "left_eye_inner", "left_eye_outer") if k in s1_xy]
+    mouth = [s1_xy[k] for k in ("mouth_right", "mouth_left") if k in s1_xy]
+    if "chin" in s1_xy or not eyes or not mouth:
+        return s1_xy
+    eye, lip = np.mean(eyes, axis=0), np.mean(mouth, axis=0)
+    return {**s1_xy, "chin": lip + CHIN_BELOW_MOUTH * (lip - eye)}
 
 
 def harris_corners(grey: np.ndarray, mask: np.ndarray, params, scale: float) -> np.ndarray:

@@ -156,4 +156,17 @@ def test_where_self_calibration_finds_no_camera_a_sweep_finds_the_focal():
     assert abs(found_fov - true_fov) <= 0.5 + 1e-9
     assert rotation_error_deg(calib.R, scene.R) < 0.5
     with pytest.raises(DegenerateInputError, match="no real camera"):
-        calibrate(scene.observations, scene.image_size, params=CalibrationParams(selfcalib=blind, focal_sweep=False))
+        calibrate(scene.observations, scene.image_size,
+                  params=CalibrationParams(selfcalib=blind, focal_sweep=False, sweep_start=False))
+
+
+def test_where_self_calibration_finds_no_camera_the_sweep_starts_a_free_focal_adjustment():
+    """By default (sweep_start) the sweep's best field of view only starts a bundle
+    adjustment with the focal length free: views that pin the focal length down give it
+    far inside the sweep's 1° step."""
+    from o3dface.calib.selfcalib import SelfCalibParams
+    scene = make_scene(SceneParams(noise_px=0.3), seed=5)
+    calib = calibrate(scene.observations, scene.image_size, params=CalibrationParams(selfcalib=SelfCalibParams(min_focal=1e3)))
+    assert calib.report.focal_source == "sweep"
+    assert calib.K[0, 0] == pytest.approx(scene.K[0, 0], rel=0.003)
+    assert np.isfinite(calib.report.intrinsic_std_px[0])

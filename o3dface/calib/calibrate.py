@@ -56,7 +56,13 @@ class CalibrationParams:
     about the best) scored by the reprojection RMSE of a bundle adjustment holding it.
     The sweep is off by default: where the views leave the focal length loose, the RMSE
     is nearly flat along it too (measured on photo-like captures of the sample: 42-45 %
-    off at 0.4 px RMSE), so a known focal length is the better remedy."""
+    off at 0.4 px RMSE), so a known focal length is the better remedy. With `sweep_start`
+    (on by default) the sweep runs too, as a start only: its best field of view starts a
+    bundle adjustment with the focal length free, kept when that pins the focal length
+    down (max_focal_std, max_focal_move from the swept one), else the self-calibration's
+    refusal stands; where the projective reconstruction of small images is too loose for
+    the absolute dual quadric (the sample at 640x480 and 512x512: no camera), this finds
+    the focal length to 0.11 % (640x480)."""
     projective: ProjectiveParams = ProjectiveParams()
     selfcalib: SelfCalibParams = SelfCalibParams()
     bundle: BundleParams = BundleParams()
@@ -72,6 +78,7 @@ class CalibrationParams:
     fov_deg: float | None = None
     focal_source: str = "user"
     focal_sweep: bool = False
+    sweep_start: bool = True
     sweep_fov_deg: tuple[float, float] = (20.0, 75.0)
     outlier_sigmas: float = 4.0
     min_outlier_px: float = 0.5
@@ -151,24 +158,28 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
     else:
         try:
             metric, source = self_calibrate(projective.P, projective.X, seen, reference, params.selfcalib), "self-calibration"
-        except DegenerateInputError:
-            if not params.focal_sweep:
+        except DegenerateInputError as error:
+            if not (params.focal_sweep or params.sweep_start):
                 raise
-            metric, source = None, "sweep"
+            metric, source, refusal = None, "sweep", error
     timings["selfcalib"], clock = time.perf_counter() - clock, time.perf_counter()
     if metric is not None:
         _check_rotation(metric.R, params)
         try:
             result = _adjust_with_outlier_rounds(metric, obs, inliers, reference, frame, params, source != "self-calibration")
             _check_result(result, frame, params, metric.K[0, 0] * frame.scale, source != "self-calibration")
-        except DegenerateInputError:
-            if source != "self-calibration" or not params.focal_sweep:
+        except DegenerateInputError as error:
+            if source != "self-calibration" or not (params.focal_sweep or params.sweep_start):
                 raise
-            metric, source, inliers = None, "sweep", projective.inliers.copy()
+            metric, source, inliers, refusal = None, "sweep", projective.inliers.copy(), error
+    released = False
     if metric is None:
         metric, result = _focal_sweep(projective, obs, inliers, reference, frame, params)
         _check_rotation(metric.R, params)
-    held = source != "self-calibration"
+        result, released = _release_focal(result, obs, inliers, reference, frame, params)
+        if not (released or params.focal_sweep):
+            raise refusal
+    held = source != "self-calibration" and not released
     timings["bundle"], clock = time.perf_counter() - clock, time.perf_counter()
     threshold = _outlier_threshold(result.errors, params) / frame.scale
     points, all_inliers, errors = _all_points(result, every, core, on_core, inliers, threshold)
@@ -251,6 +262,21 @@ def _focal_sweep(projective, obs: Observations, inliers: np.ndarray, reference: 
     scores.update({fov: score(fov) for fov in np.arange(best - 4.0, best + 4.5, 1.0) if lo <= fov <= hi})
     metric = start(min(scores, key=scores.get))
     return metric, _adjust_with_outlier_rounds(metric, obs, inliers, reference, frame, params, True)
+
+
+def _release_focal(result, obs: Observations, inliers: np.ndarray, reference: int, frame: ImageFrame,
+                   params: CalibrationParams):
+    """The swept solution adjusted once more with the focal length free: where the views
+    pin it down, this lands on it (the sweep's 1° steps leave a few per cent). Kept, with
+    True, when it passes `_check_result` against the swept focal length (known to
+    max_focal_std, moved less than max_focal_move); else the swept solution and False."""
+    free = bundle_adjust(result.K, result.R, result.t, result.points, obs.select(inliers), reference,
+                         frame.scale, replace(params.bundle, hold_focal=False))
+    try:
+        _check_result(free, frame, params, result.K[0, 0] * frame.scale)
+    except DegenerateInputError:
+        return result, False
+    return free, True
 
 
 def _check_counts(obs: Observations, params: CalibrationParams) -> None:
