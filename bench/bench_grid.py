@@ -14,14 +14,15 @@ Environment: O3DFACE_BENCH_SUBJECTS (default the sample and ict:100..119, identi
 setting was tuned on), O3DFACE_BENCH_SEEDS (default 1), O3DFACE_BENCH_CAPTURES (names
 below; default all), O3DFACE_BENCH_COLMAP (subjects that also get a pycolmap run;
 default none), O3DFACE_BENCH_WORKERS (processes, default 2). Datasets are kept in
-bench/out/grid/ and reused.
+bench/out/grid/ and reused; each row is also appended to bench/out/grid/rows.jsonl as it
+comes (a run cut short keeps what it measured).
 """
 from __future__ import annotations
 
 import json
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -63,11 +64,14 @@ def run() -> list[dict]:
     jobs = [(name, spec, seed, spec in colmap) for name in names for spec in subjects for seed in seeds]
     jobs.sort(key=lambda job: -np.prod(capture_params(job[0], job[2]).size))  # the slowest first
     workers = int(os.environ.get("O3DFACE_BENCH_WORKERS", "2"))
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+    OUT.mkdir(parents=True, exist_ok=True)
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool, open(OUT / "rows.jsonl", "a") as log:
         rows = []
-        for row in pool.map(run_one, jobs):
-            rows.append(row)
-            print(row, flush=True)
+        for done in as_completed([pool.submit(run_one, job) for job in jobs]):
+            rows.append(done.result())
+            print(rows[-1], flush=True)
+            log.write(json.dumps(rows[-1]) + "\n")
+            log.flush()
     order = {name: i for i, name in enumerate(CAPTURES)}
     rows.sort(key=lambda r: (order[r["capture"]], subjects.index(r["subject"]), r["seed"]))
     summary = summarise(rows)

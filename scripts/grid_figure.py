@@ -27,7 +27,7 @@ def main() -> None:
     args = parser.parse_args()
     captures, subjects, rms = grid_table(args.results)
     short = [s.replace("ict:", "") for s in subjects]
-    title = "face RMS x 1000 (normalised, head height 2); columns: sample and ICT seeds; x: failed"
+    title = "face RMS x 1000 (head height 2); x: failed"
     print(table_heat_map(rms, captures, short, args.vmax, args.out, title))
 
 
