@@ -15,7 +15,8 @@ setting was tuned on), O3DFACE_BENCH_SEEDS (default 1), O3DFACE_BENCH_CAPTURES (
 below; default all), O3DFACE_BENCH_COLMAP (subjects that also get a pycolmap run;
 default none), O3DFACE_BENCH_WORKERS (processes, default 2). Datasets are kept in
 bench/out/grid/ and reused; each row is also appended to bench/out/grid/rows.jsonl as it
-comes (a run cut short keeps what it measured).
+comes (a run cut short keeps what it measured: `python -m bench.bench_grid` writes the
+results from it).
 """
 from __future__ import annotations
 
@@ -72,17 +73,39 @@ def run() -> list[dict]:
             print(rows[-1], flush=True)
             log.write(json.dumps(rows[-1]) + "\n")
             log.flush()
-    order = {name: i for i, name in enumerate(CAPTURES)}
-    rows.sort(key=lambda r: (order[r["capture"]], subjects.index(r["subject"]), r["seed"]))
-    summary = summarise(rows)
+    return write_summary(rows, subjects)
+
+
+def write_summary(rows: list[dict], subjects: list[str]) -> list[dict]:
+    """The rows in grid order; their summary per capture printed and written to
+    bench/results/grid_summary.json."""
     from bench.__main__ import machine, table
+    order = {name: i for i, name in enumerate(CAPTURES)}
+    rows = sorted(rows, key=lambda r: (order[r["capture"]], subjects.index(r["subject"]), r["seed"]))
+    summary = summarise(rows)
     print("\n## Summary per capture\n" + table(summary))
-    target = HERE / "results" / "grid_summary.json"
-    target.parent.mkdir(exist_ok=True)
-    tmp = target.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps({"title": TITLE + ": summary", "machine": machine(), "rows": summary}, indent=1) + "\n")
-    tmp.replace(target)
+    _write(HERE / "results" / "grid_summary.json", {"title": TITLE + ": summary", "machine": machine(), "rows": summary})
     return rows
+
+
+def results_from_log() -> None:
+    """bench/results/grid.json and grid_summary.json from bench/out/grid/rows.jsonl (a run
+    cut short, or one spread over several processes); the last row of a case counts."""
+    from bench.__main__ import machine
+    rows = {}
+    for line in (OUT / "rows.jsonl").read_text().splitlines():
+        row = json.loads(line)
+        rows[(row["capture"], row["subject"], row["seed"])] = row
+    subjects = list(dict.fromkeys(DEFAULT_SUBJECTS.split() + [r["subject"] for r in rows.values()]))
+    ordered = write_summary(list(rows.values()), subjects)
+    _write(HERE / "results" / "grid.json", {"title": TITLE, "machine": machine(), "rows": ordered})
+
+
+def _write(path: Path, doc: dict) -> None:
+    path.parent.mkdir(exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    tmp.replace(path)
 
 
 def capture_params(name: str, seed: int) -> SynthParams:
@@ -139,3 +162,7 @@ def summarise(rows: list[dict]) -> list[dict]:
                     "goal": f"median<={median_goal:g}, max<={max_goal:g}", "meets": meets,
                     "first_failure": f"{failed[0]['subject']}: {failed[0]['status']}" if failed else ""})
     return out
+
+
+if __name__ == "__main__":
+    results_from_log()
