@@ -226,7 +226,7 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
         metric.K[0, 0] * frame.scale, result.intrinsic_std_px, max_relative_rotation_deg(metric.R), source,
         int((~trusted).sum()), timings)
     return Calibration(frame.matrix @ result.K, result.R, result.t, points,
-                       _point_errors(every.track[all_inliers], errors[all_inliers] * frame.scale, len(points)),
+                       track_rms_errors(every.track[all_inliers], errors[all_inliers] * frame.scale, len(points)),
                        all_inliers, result.rmse, report)
 
 
@@ -403,7 +403,7 @@ def _all_points(result, every: Observations, core, on_core, core_inliers, thresh
     return points, inliers, reprojection_errors(P, homogeneous, every)
 
 
-def _point_errors(track: np.ndarray, errors_px: np.ndarray, n_tracks: int) -> np.ndarray:
+def track_rms_errors(track: np.ndarray, errors_px: np.ndarray, n_tracks: int) -> np.ndarray:
     """(n_tracks,) RMS reprojection error per track (pixels) over its sightings `track`
     (k,) with errors (k,), NaN where none."""
     sums = np.bincount(track, weights=errors_px**2, minlength=n_tracks)

@@ -18,6 +18,7 @@ import numpy as np
 
 from ..errors import InputError
 from .observations import ImageFrame, Observations
+from .calibrate import track_rms_errors
 from .projective import reprojection_errors, triangulate, triangulate_robust
 
 
@@ -74,9 +75,5 @@ def triangulate_labelled(K: np.ndarray, R: np.ndarray, t: np.ndarray, observatio
     points[np.bincount(seen.track[kept], minlength=n_labels) < 2] = np.nan
     kept &= np.isfinite(points[seen.track, 0])
     errors = reprojection_errors(P, X, seen) * frame.scale
-    sums = np.bincount(seen.track[kept], weights=errors[kept] ** 2, minlength=n_labels)
-    counts = np.bincount(seen.track[kept], minlength=n_labels)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        rms = np.where(counts > 0, np.sqrt(sums / np.maximum(counts, 1)), np.nan)
     inliers[np.flatnonzero(mine)] = kept
-    return LabelledPoints(points, rms, inliers, threshold, sigma)
+    return LabelledPoints(points, track_rms_errors(seen.track[kept], errors[kept], n_labels), inliers, threshold, sigma)
