@@ -54,12 +54,15 @@ class TrackingParams:
     changes from view to view and is smooth, skin texture is fine. Measured on the sample
     (9 views, 1024²), against CLAHE: 5,530 tracks of 4.3 views on plain renders (CLAHE:
     3,520 of 4.0) and 5,290 of 3.8 under a room light (CLAHE: 1,300 of 2.6, the Harris
-    threshold set by highlights and the skin's texture weak in the shade). An image whose
-    noise (`noise_level`) exceeds `denoise_above` grey levels is first smoothed by a
-    Gaussian of `denoise_px`: under sensor noise of 2.5 grey levels the sample gives 5,190
-    tracks of 4.3 views, against 1,720 of 3.9 (weak skin texture fails the NCC test in
-    the noise); clean renders (noise 0.3) are left as they are: smoothing them cost 7
-    views of 512² over ±30° their focal length. static_px: a track whose sightings all lie
+    threshold set by highlights and the skin's texture weak in the shade). Every image is
+    first smoothed by a Gaussian of `presmooth_px` (x the image's scale): sensor noise, and
+    the blocks JPEG makes of it, otherwise fail weak skin texture in the NCC test. Measured
+    (9 views, ±40°, `reconstruct`, face RMS aligned by the cameras): the sample under the
+    photo preset 0.0266 -> 0.0103 (2,400 -> 4,250 tracks), sensor noise 2.5 + JPEG 85
+    0.0181 -> 0.0091, and clean renders no worse (sample 0.0049 -> 0.0049, ict:1 0.0055 ->
+    0.0048, 7 views of 512² over ±30° 0.0141 -> 0.0085); 0.7 and 1.4 px did no better. A
+    noise estimate cannot decide where to smooth: JPEG removes the fine-scale noise it
+    reads (0.42 grey levels on the photo preset, 0.34 on a clean render). static_px: a track whose sightings all lie
     within this distance of its first while the S1 clicks of those views moved at least
     ten times as far is the room behind the head (a fixed camera sees the background
     still), not the face; measured on ict:1 under the photo preset: 184 of 4,500 tracks."""
@@ -83,15 +86,14 @@ class TrackingParams:
     max_refine_px: float = 2.0
     refine_iterations: int = 5
     contrast_px: float = 8.0
-    denoise_above: float = 1.0
-    denoise_px: float = 1.0
+    presmooth_px: float = 1.0
     static_px: float = 2.0
 
     def check(self) -> None:
         if (self.max_corners < 1 or self.window_px < 5 or self.levels < 0 or self.patch_px < 3
                 or self.neighbours < 2 or self.refine_neighbours < 3 or self.refine_iterations < 1 or min(
                     self.max_back_px, self.band_px, self.min_distance_px, self.weight_sigma, self.max_refine_px,
-                    self.contrast_px, self.denoise_px, self.static_px) <= 0):
+                    self.contrast_px, self.presmooth_px, self.static_px) <= 0):
             raise InputError("TrackingParams", "max_corners >= 1, window_px >= 5, levels >= 0, "
                                                "patch_px >= 3, neighbours >= 2, refine_neighbours >= 3, "
                                                "refine_iterations >= 1 and positive distances are required")
@@ -122,7 +124,7 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
     from the middle outwards: each seeds the corners not already near a track's sighting
     there and follows them towards both ends of the turn."""
     params.check()
-    images = normalised_contrast([_denoised(g, params, scale) for g in grey], params.contrast_px * scale)
+    images = normalised_contrast([_presmoothed(g, params, scale) for g in grey], params.contrast_px * scale)
     masks = [face_mask(g.shape, xy, params.margin) for g, xy in zip(grey, s1_xy)]
     n = len(images)
     positions, seeds, strength = np.full((0, n, 2), np.nan), np.zeros(0, np.int64), np.zeros(0)
@@ -277,19 +279,8 @@ def equalised(grey: list, clahe: float) -> list:
     return images
 
 
-def noise_level(grey: np.ndarray) -> float:
-    """The image noise's standard deviation in grey levels, from the mean absolute
-    response to a mask that cancels smooth image structure (Immerkær 1996). JPEG's
-    quantisation removes much of the fine-scale noise, and so it reads lower there."""
-    mask = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]], np.float32)
-    response = cv2.filter2D(np.asarray(grey, np.float32), -1, mask)[1:-1, 1:-1]
-    return float(np.sqrt(np.pi / 2) / 6 * np.mean(np.abs(response)))
-
-
-def _denoised(grey: np.ndarray, params: TrackingParams, scale: float) -> np.ndarray:
-    if noise_level(grey) <= params.denoise_above:
-        return grey
-    return cv2.GaussianBlur(np.asarray(grey, np.float32), (0, 0), params.denoise_px * scale)
+def _presmoothed(grey: np.ndarray, params: TrackingParams, scale: float) -> np.ndarray:
+    return cv2.GaussianBlur(np.asarray(grey, np.float32), (0, 0), params.presmooth_px * scale)
 
 
 def normalised_contrast(grey: list, sigma_px: float, gain: float = 40.0, floor: float = 2.0) -> list:

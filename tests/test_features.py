@@ -11,6 +11,7 @@ from o3dface.features import (ClickParams, TrackParams, Tracks, build_tracks, ma
                               refine_clicks)
 from o3dface.tracking import TrackingReport, fundamental_magsac, track_points
 from o3dface.io import Features, read_cameras, read_features, read_image, read_landmarks, read_mesh
+from o3dface.capture.conditions import CaptureConditions
 from o3dface.synth import SynthParams, load_subject, make_dataset
 
 
@@ -206,10 +207,19 @@ def test_contrast_normalisation_removes_smooth_shading_and_keeps_texture():
     assert flat[inner].std() > 20  # the texture is there, at a usable contrast
 
 
-@pytest.mark.parametrize("sigma", [0.0, 1.5, 4.0])
-def test_noise_level_reads_the_added_noise(sigma):
-    from o3dface.tracking import noise_level
-    rng = np.random.default_rng(1)
-    y, x = np.mgrid[0:300, 0:300]
-    smooth = (100 + 60 * np.sin(x / 40.0) * np.cos(y / 55.0)).astype(np.float32)
-    assert noise_level(smooth + rng.normal(0, sigma, smooth.shape)) == pytest.approx(sigma, abs=0.1 + 0.05 * sigma)
+def test_sensor_noise_under_jpeg_keeps_most_of_the_clean_capture_s_tracks(tmp_path):
+    """JPEG turns sensor noise into blocks that fail weak skin texture in the NCC test
+    unless the images are smoothed first."""
+    subject, counts = load_subject("sample"), {}
+    for name, capture in {"clean": CaptureConditions(),
+                          "noisy": CaptureConditions(sensor_noise=2.5, jpeg_quality=85)}.items():
+        folder = tmp_path / name
+        make_dataset(subject, folder, SynthParams(views=5, yaw_deg=30, noise_px=0.5, size=(768, 768), seed=2,
+                                                  capture=capture))
+        images = {p.name: read_image(p) for p in sorted((folder / "images").iterdir())}
+        tracks = build_tracks(images, read_features(folder / "features.json"))
+        s2 = np.array([label is None for label in tracks.labels])
+        counts[name] = s2.sum()
+        _, errors = _triangulate(tracks, read_cameras(folder / "cameras.json"))
+        assert np.median(errors[s2[tracks.track]]) < 1.0
+    assert counts["noisy"] >= 0.6 * counts["clean"]  # measured: 0.67; without the smoothing 0.32
