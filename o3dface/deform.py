@@ -80,7 +80,8 @@ class DeformReport:
                        "rejected_curvature": c.rejected_curvature,
                        "rejected_visibility": c.rejected_visibility,
                        "rejected_fixed": c.rejected_fixed},
-                "improve": {"flips": self.improve.flips, "collapses": self.improve.collapses},
+                "improve": {"flips": self.improve.flips, "splits": self.improve.splits,
+                            "collapses": self.improve.collapses},
                 "quality_before": vars(q0), "quality_after": vars(q1), "seconds": self.seconds}
 
 

@@ -1,16 +1,31 @@
 """Mesh improvement: remove small and skinny facets, then a Laplacian smoothing that keeps
 the triangulation Delaunay (Section 3.5 of the paper).
 
-Skinny facets (radius-edge ratio above `max_radius_edge_ratio`) go by edge flips (an
-edge whose two opposite angles sum to more than pi is flipped, the Delaunay criterion,
-when its two facets are nearly coplanar so the shape is kept) and by collapsing the
-shortest edge of those a flip cannot fix (needles). The smoothing moves each interior
-vertex towards the centroid of its neighbours but keeps it on its one-ring: the target
-is mapped to its closest point on the vertex's own facets, i.e. expressed in barycentric
-coordinates of one of them, so the surface does not shrink; flips after each sweep keep
-the triangulation Delaunay. After the last smoothing, flips and collapses alone repeat
-until no needle is left (the smoothing can leave one behind). Vertices named `fixed` (the labelled ones) neither move nor
-go away; the report's `vertex_map` follows every input vertex to its output index.
+Skinny facets (radius-edge ratio above `max_radius_edge_ratio`) go by three operations.
+Edge flips: an edge whose two opposite angles sum to more than pi is flipped (the
+Delaunay criterion) when the quad of its two facets is nearly flat, so the shape is
+kept; flat means that either the two facets or the two a flip makes meet at less than
+`flip_max_dihedral_deg` (a cap's normal is ill-conditioned, so two caps on one long
+edge can meet at a large angle although the four points lie almost in one plane).
+Border splits: a cap whose long edge is on the border cannot be flipped; its obtuse
+corner encroaches upon that edge, which is split at its midpoint (Ruppert's rule for
+encroached segments), so the border keeps its shape. Collapses: the shortest edge of
+what is left (needles, and the two needles of a split cap) collapses, onto its held end
+if it has one. The smoothing moves each interior vertex towards the centroid of its
+neighbours but keeps it on its one-ring: the target is mapped to its closest point on
+the vertex's own facets, i.e. expressed in barycentric coordinates of one of them, so the
+surface does not shrink; flips after each sweep keep the triangulation Delaunay.
+
+After the rounds, a last resort: while a facet is above the ratio (at most
+`cleanup_sweeps` times), the corners of those facets alone take one smoothing sweep and
+flips, splits and collapses repeat. The smoothing of the rounds can leave a needle
+behind, and a cap whose corner sits near a long edge (typically on the border, where the
+interior is denser) is pulled away from it over more sweeps than the rounds give; the
+other vertices stay where they are. This bounds the ratio on every capture measured, but
+it is no proof: a facet folded over its neighbours (its normal against theirs, left by an
+earlier stage) can survive, as no shape-keeping operation applies to it. Vertices named
+`fixed` (the labelled ones) neither move nor go away; the report's `vertex_map` follows
+every input vertex to its output index (the vertices the splits add have none).
 """
 from __future__ import annotations
 
@@ -30,24 +45,30 @@ from .quality import (QualityReport, corner_angles, edge_faces, make_mesh, measu
 @dataclass(frozen=True)
 class ImproveParams:
     """max_radius_edge_ratio: facets above it are removed (2.0: min angle ~14.5 deg);
-    rounds: sweeps of flips, collapses and smoothing; flip_max_dihedral_deg: flips only
-    between facets this close to coplanar; smoothing_step: fraction of the way to the
+    rounds: sweeps of flips, splits, collapses and smoothing; cleanup_sweeps: at most this
+    many sweeps after them while a facet is above the ratio (flips, splits, collapses and
+    the smoothing of those facets' corners alone); flip_max_dihedral_deg: flips only
+    where the quad is this close to flat; smoothing_step: fraction of the way to the
     target per sweep."""
     max_radius_edge_ratio: float = 2.0
     rounds: int = 12
+    cleanup_sweeps: int = 6
     flip_max_dihedral_deg: float = 25.0
     smoothing_step: float = 0.8
 
     def __post_init__(self):
-        if self.max_radius_edge_ratio <= 0.5 or self.rounds < 1 or not 0 < self.smoothing_step <= 1:
+        if (self.max_radius_edge_ratio <= 0.5 or self.rounds < 1 or self.cleanup_sweeps < 1
+                or not 0 < self.smoothing_step <= 1):
             raise InputError("ImproveParams", "ratio must exceed 0.5, rounds >= 1, "
-                             "smoothing_step in (0, 1]")
+                             "cleanup_sweeps >= 1, smoothing_step in (0, 1]")
 
 
 @dataclass(frozen=True)
 class ImproveReport:
-    """vertex_map: (n_in,) int64 output index of each input vertex, -1 if collapsed away."""
+    """vertex_map: (n_in,) int64 output index of each input vertex, -1 if collapsed away;
+    splits: border edges split at their midpoint (each adds a vertex)."""
     flips: int
+    splits: int
     collapses: int
     vertex_map: np.ndarray = field(repr=False)
     seconds: float
@@ -63,35 +84,54 @@ def improve_mesh(mesh: o3d.geometry.TriangleMesh, *, params: ImproveParams = Imp
     vertices, triangles = mesh_arrays(mesh)
     pinned = np.zeros(len(vertices), bool)
     pinned[np.asarray(fixed, dtype=np.int64)] = True
-    flips = collapses = 0
+    counts = np.zeros(3, np.int64)  # flips, splits, collapses
     for _ in range(params.rounds):
-        vertices, triangles, n_flips, n_collapses = _flip_and_collapse(vertices, triangles, pinned, params)
-        flips, collapses = flips + n_flips, collapses + n_collapses
+        vertices, triangles, pinned, done = _flip_split_and_collapse(vertices, triangles, pinned, params)
+        counts += done
         vertices = smooth_on_one_rings(vertices, triangles, params.smoothing_step, pinned)
-    for _ in range(params.rounds):  # the last smoothing may leave needles: clear them
-        vertices, triangles, n_flips, n_collapses = _flip_and_collapse(vertices, triangles, pinned, params)
-        flips, collapses = flips + n_flips, collapses + n_collapses
-        if n_collapses == 0:
+    for sweep in range(params.cleanup_sweeps):  # the last smoothing may leave skinny facets
+        if sweep:
+            vertices = _smooth_skinny_corners(vertices, triangles, skinny, pinned, params.smoothing_step)
+        vertices, triangles, pinned, done = _flip_split_and_collapse(vertices, triangles, pinned, params)
+        counts += done
+        skinny = radius_edge_ratios(vertices, triangles) > params.max_radius_edge_ratio
+        if not skinny.any():
             break
     used = np.unique(triangles)
     renumber = np.full(len(vertices), -1)
     renumber[used] = np.arange(len(used))
     new_mesh = make_mesh(vertices[used], renumber[triangles])
-    return new_mesh, ImproveReport(flips=flips, collapses=collapses, vertex_map=renumber,
+    flips, splits, collapses = (int(c) for c in counts)
+    return new_mesh, ImproveReport(flips=flips, splits=splits, collapses=collapses,
+                                   vertex_map=renumber[:len(mesh.vertices)],
                                    seconds=time.perf_counter() - start,
                                    quality_before=measure(mesh), quality_after=measure(new_mesh))
 
 
-def _flip_and_collapse(vertices, triangles, pinned, params):
-    """One pass of Delaunay flips then needle collapses: (vertices, triangles, flips, collapses)."""
+def _flip_split_and_collapse(vertices, triangles, pinned, params):
+    """One pass of Delaunay flips, encroached border splits, then needle collapses:
+    (vertices, triangles, pinned grown by the split vertices, (3,) counts of flips, splits
+    and collapses)."""
     triangles, flips = flip_to_delaunay(vertices, triangles, params.flip_max_dihedral_deg)
+    vertices, triangles, splits = split_encroached_borders(vertices, triangles, params.max_radius_edge_ratio)
+    pinned = np.r_[pinned, np.zeros(splits, bool)]
     vertices, triangles, collapses = collapse_needles(vertices, triangles, params.max_radius_edge_ratio, pinned)
-    return vertices, triangles, flips, collapses
+    return vertices, triangles, pinned, np.array([flips, splits, collapses])
+
+
+def _smooth_skinny_corners(vertices, triangles, skinny, pinned, step: float) -> np.ndarray:
+    """One smoothing sweep of the corners of the `skinny` ((m,) bool) facets only: a cap
+    or needle that no flip or collapse removes usually has a corner its neighbours' centroid
+    pulls away from the offending edge, and the other vertices stay where they are."""
+    held = np.ones(len(vertices), bool)
+    held[triangles[skinny]] = False
+    return smooth_on_one_rings(vertices, triangles, step, pinned | held)
 
 
 def flip_to_delaunay(vertices, triangles, max_dihedral_deg: float, sweeps: int = 50):
-    """Flip non-Delaunay interior edges between nearly coplanar facets, in sweeps of
-    facet-disjoint flips. Returns (new (m, 3) triangles, number of flips)."""
+    """Flip non-Delaunay interior edges whose quad is nearly flat and convex
+    (`_flip_keeps_shape`), in sweeps of facet-disjoint flips. Returns (new (m, 3)
+    triangles, number of flips)."""
     triangles = triangles.copy()
     total = 0
     cos_max = np.cos(np.radians(max_dihedral_deg))
@@ -108,8 +148,8 @@ def flip_to_delaunay(vertices, triangles, max_dihedral_deg: float, sweeps: int =
         a, b = triangles[f1, (i1 + 2) % 3], triangles[f2, (i2 + 2) % 3]
         new_key = np.sort(np.column_stack([a, b]), axis=1)
         exists = _rows_in(new_key, edges)
-        ok = (excess > 1e-9) & (np.einsum("ij,ij->i", normals[f1], normals[f2]) > cos_max) & ~exists
-        ok &= _flip_keeps_orientation(vertices, u, v, a, b, normals[f1] + normals[f2])
+        flipped = [triangle_normals(vertices, np.column_stack(t)) for t in ((u, b, a), (b, v, a))]
+        ok = (excess > 1e-9) & ~exists & _flip_keeps_shape(normals[f1], normals[f2], *flipped, cos_max)
         chosen = _facet_disjoint(np.flatnonzero(ok), excess, f1, f2, len(triangles))
         if len(chosen) == 0:
             break
@@ -117,6 +157,30 @@ def flip_to_delaunay(vertices, triangles, max_dihedral_deg: float, sweeps: int =
         triangles[f2[chosen]] = np.column_stack([b[chosen], v[chosen], a[chosen]])
         total += len(chosen)
     return triangles, total
+
+
+def split_encroached_borders(vertices, triangles, max_ratio: float):
+    """Split at its midpoint the border edge of each facet above `max_ratio` whose corner
+    opposite that edge is obtuse: the corner lies inside the edge's diametral circle, it
+    encroaches upon the border (Ruppert 1995, "A Delaunay refinement algorithm for quality
+    2-dimensional mesh generation", J. Algorithms 18: encroached segments are split).
+    Such a cap cannot be flipped (the edge has one facet), and collapsing one of its short
+    edges drags the corner's fan onto a border vertex, which skins the fan when it is finer
+    than the border edge; after the split the corner is joined to the midpoint, and that
+    short edge collapses onto the border or the smoothing pulls the corner away. The
+    midpoint lies on the edge, so the border keeps its shape and no vertex moves. Returns
+    ((n + s, 3) vertices, (m + s, 3) triangles, s), the new vertices appended in order."""
+    _, edge_of, counts = edge_faces(triangles)
+    on_border = (counts[edge_of] == 1).reshape(-1, 3)  # edge k runs from corner k to k + 1
+    opposite = np.roll(corner_angles(vertices, triangles), -2, axis=1)  # the angle facing edge k
+    skinny = radius_edge_ratios(vertices, triangles) > max_ratio
+    facet, k = np.nonzero(on_border & (opposite > np.pi / 2) & skinny[:, None])  # one obtuse corner a facet
+    a, b, c = (triangles[facet, (k + i) % 3] for i in range(3))
+    midpoint = len(vertices) + np.arange(len(facet))
+    triangles = triangles.copy()
+    triangles[facet] = np.column_stack([a, midpoint, c])
+    triangles = np.vstack([triangles, np.column_stack([midpoint, b, c])])
+    return np.vstack([vertices, 0.5 * (vertices[a] + vertices[b])]), triangles, len(facet)
 
 
 def collapse_needles(vertices, triangles, max_ratio: float, fixed: np.ndarray | None = None):
@@ -205,11 +269,22 @@ def _rows_in(rows: np.ndarray, table: np.ndarray) -> np.ndarray:
     return np.isin(rows[:, 0] * big + rows[:, 1], keys)
 
 
-def _flip_keeps_orientation(vertices, u, v, a, b, normal) -> np.ndarray:
-    """Both facets after the flip face along `normal` (the quad is convex)."""
-    n1 = triangle_normals(vertices, np.column_stack([u, b, a]), unit=False)
-    n2 = triangle_normals(vertices, np.column_stack([b, v, a]), unit=False)
-    return (np.einsum("ij,ij->i", n1, normal) > 0) & (np.einsum("ij,ij->i", n2, normal) > 0)
+def _flip_keeps_shape(before1, before2, after1, after2, cos_max: float) -> np.ndarray:
+    """(k,) whether flipping the diagonal of each quad keeps its shape, from the (k, 3) unit
+    normals of its two facets before and after: the quad is flat (the tetrahedron the flip
+    sweeps is thin), i.e. the dihedral angle of one of the two pairs is below the bound
+    (cos > `cos_max`), and convex (both new facets face along the old ones' mean normal).
+    Either pair may show the flatness: a cap's normal is ill-conditioned (it swings with
+    a small move of its obtuse corner), so two caps that share their long edge can meet
+    at a large dihedral angle while the well-shaped facets of the flip lie in one plane."""
+    flat = np.maximum(_dots(before1, before2), _dots(after1, after2)) > cos_max
+    mean = before1 + before2
+    return flat & (_dots(after1, mean) > 0) & (_dots(after2, mean) > 0)
+
+
+def _dots(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(k,) row-wise dot products of two (k, 3) arrays."""
+    return np.einsum("ij,ij->i", x, y)
 
 
 def _facet_disjoint(candidates, score, f1, f2, n_facets) -> np.ndarray:
