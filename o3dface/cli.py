@@ -187,7 +187,7 @@ def run_calibrate(args) -> int:
     from .io import jsonable, read_features, refuse_overwrite, write_cameras, write_point_cloud
     from dataclasses import replace
     from .io import image_folder
-    from .pipeline import ReconstructParams, calibrated_cameras, load_images
+    from .pipeline import ReconstructParams, calibrated_cameras, calibration_warnings, load_images
     params = ReconstructParams()
     params = replace(params, calibration=calibration_params(args, params.calibration))
     if args.free_principal_point:
@@ -201,10 +201,15 @@ def run_calibrate(args) -> int:
     size = next(iter(photos.values())).shape[1::-1]
     clicks = read_features(features, image_size=tuple(size), views=list(photos))
     tracks = build_tracks(photos, clicks, params.features)
-    calibration = calibrate(tracks.observations(), tuple(size), params=params.calibration)
+    calibration = calibrate(tracks.observations(), tuple(size), params=params.calibration,
+                            suspect=tracks.expression_tracks())
+    warnings = calibration_warnings(calibration)
+    for warning in warnings:
+        print(f"warning: {warning}", file=sys.stderr)
     cameras = calibrated_cameras(calibration, tracks.views, tuple(size))
     std = calibration.report.intrinsic_std_px
-    cameras = replace(cameras, extra={**cameras.extra, "intrinsic_std_px": jsonable(dict(zip(("f", "cx", "cy"), std)))})
+    cameras = replace(cameras, extra={**cameras.extra, "intrinsic_std_px": jsonable(dict(zip(("f", "cx", "cy"), std))),
+                                      "warnings": warnings})
     if args.colmap:
         from .calib.colmap import colmap_calibrate, colmap_from_matches, compare
         own = colmap_calibrate(images, tracks.views)

@@ -20,7 +20,7 @@ from typing import Callable
 import numpy as np
 import open3d as o3d
 
-from .calib.calibrate import CalibrationParams, calibrate
+from .calib.calibrate import Calibration, CalibrationParams, calibrate
 from .calib.labelled import LabelledParams, triangulate_labelled
 from .calib.observations import Observations
 from .deform import DeformParams, deform
@@ -98,6 +98,9 @@ def reconstruct(images, features, generic: str | None = None, *,
                                         suspect=tracks.expression_tracks()),
                       lambda c: f"K f={c.K[0, 0]:.1f} px (from the {c.report.focal_source}), RMSE {c.rmse:.2f} px, "
                                 f"{c.report.n_points} points")
+    warnings = calibration_warnings(calibration)
+    for warning in warnings:
+        say(f"warning: {warning}")
     cameras = calibrated_cameras(calibration, tracks.views, _size(photos))
     s1, s2, sightings = _points(calibration, tracks, _size(photos), params)
     deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px, params.labelled),
@@ -108,12 +111,27 @@ def reconstruct(images, features, generic: str | None = None, *,
                                    lambda: _texture(mesh, cameras, photos, deform_report.head_frame, params.texture),
                                    lambda t: f"{t[1].views_used} views, {t[1].texels_covered} texels seen")
     report = {"stages": run.timings, "s1_source": clicks.source or "clicks", "features": tracks.report,
-              "calibration": calibration.report, "calibration_rmse_px": calibration.rmse, "s1_points": len(s1),
+              "calibration": calibration.report, "calibration_rmse_px": calibration.rmse, "warnings": warnings,
+              "s1_points": len(s1),
               "s2_points": len(s2),
               "deformation": deform_report.summary(), "texture": texture_report}
     landmarks = {k: vertices[i] for k, i in deform_report.labels.items()}
     return Result(_textured_mesh(textured), cameras, s1, s2, landmarks, deform_report.head_frame, report,
                   sightings, photos)
+
+
+def calibration_warnings(calibration: Calibration) -> list[str]:
+    """What the user should know about a calibration that was accepted. Tracks of the lips
+    and jaw held out as not rigid with the rest mean a face that moved between the views
+    (talking): the rest then still moves a little with it, and the focal length comes out a
+    few per cent off (the photo preset on ict:1-3: 1.8-8 %, against 0.02-0.04 % for the
+    same captures without expressions), a bias its standard deviation does not show."""
+    held = calibration.report.n_held_out
+    if not held:
+        return []
+    return [f"{held} tracks of the lips and jaw moved apart from the rest of the head between the views "
+            "(a talking subject?) and were left out of the calibration; the focal length may still be a few "
+            "per cent off: give it with --focal PX or --fov DEG if it is known"]
 
 
 def load_images(images) -> dict[str, np.ndarray]:

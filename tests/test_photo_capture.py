@@ -10,6 +10,7 @@ from o3dface.calib.observations import Observations
 from o3dface.calib.simulate import SceneParams, make_scene
 from o3dface.errors import InputError
 from o3dface.features import Tracks
+from o3dface.pipeline import calibration_warnings
 from o3dface.tracking import static_tracks
 
 EYES_AND_MOUTH = {"right_eye_inner": (-20.0, 0.0), "left_eye_inner": (20.0, 0.0),
@@ -78,6 +79,13 @@ def test_suspect_tracks_that_turn_out_rigid_rejoin_the_adjustment():
     result = calibrate(sightings, scene.image_size, suspect=lower)
     assert result.report.n_held_out == 0
     assert abs(result.K[0, 0] / scene.K[0, 0] - 1) < 0.005
+    assert calibration_warnings(result) == []
+
+
+def test_a_moving_jaw_is_named_in_a_warning_with_the_remedy():
+    scene, lower, sightings = _talking_scene()
+    warnings = calibration_warnings(calibrate(sightings, scene.image_size, suspect=lower))
+    assert len(warnings) == 1 and f"{lower.sum()} tracks" in warnings[0] and "--focal" in warnings[0]
 
 
 def test_a_suspect_mask_of_the_wrong_length_is_an_input_error():
