@@ -25,6 +25,8 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command line `argv` (default: sys.argv[1:]); return the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    from .parallel import one_heap
+    one_heap()
     try:
         _check_out(args)
         return args.run(args) or 0

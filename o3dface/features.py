@@ -272,7 +272,8 @@ def match_points_report(images: dict, s1: Features, *,
 
 def check_inputs(images: dict, features: Features) -> tuple[list, list]:
     """Validate images and clicks; return the view names in turning order
-    (`view_order.turning_order`) and {name: (h, w) float32 grey}.
+    (`view_order.turning_order`) and {name: (h, w) uint8 grey} (a quarter of float32's
+    memory: 33 views of 1024² hold 35 MB, not 140).
     Raises InputError naming the view or label that is wrong."""
     if not isinstance(images, dict) or len(images) < 2:
         raise InputError("images", "need a dict of at least two views {name: (h, w, 3) uint8}")
@@ -297,7 +298,7 @@ def check_inputs(images: dict, features: Features) -> tuple[list, list]:
             x, y = np.asarray(xy, float)
             if not (-0.5 <= x <= w - 0.5 and -0.5 <= y <= h - 0.5):
                 raise InputError(f"features.{label}.{view}", f"({x:g}, {y:g}) lies outside the {w}x{h} image")
-    grey = {n: cv2.cvtColor(np.asarray(images[n], np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32) for n in names}
+    grey = {n: cv2.cvtColor(np.asarray(images[n], np.uint8), cv2.COLOR_RGB2GRAY) for n in names}
     return turning_order(features, names), grey
 
 
@@ -346,10 +347,10 @@ def match_patch(ref_grey: np.ndarray, ref_xy, grey: np.ndarray, guess_xy, patch:
     `grey` within +-search pixels of `guess_xy`: ((2,) pixels, best NCC, whether the
     peak is inside the window: one on its border is no local maximum, so no match).
     The NCC surface comes from cv2.matchTemplate; the peak is refined by a parabola per axis."""
-    template = cv2.getRectSubPix(ref_grey, (patch, patch), (float(ref_xy[0]), float(ref_xy[1])))
+    template = cv2.getRectSubPix(ref_grey, (patch, patch), (float(ref_xy[0]), float(ref_xy[1])), patchType=cv2.CV_32F)
     centre = np.rint(np.asarray(guess_xy, float))
     side = patch + 2 * search
-    region = cv2.getRectSubPix(grey, (side, side), (float(centre[0]), float(centre[1])))
+    region = cv2.getRectSubPix(grey, (side, side), (float(centre[0]), float(centre[1])), patchType=cv2.CV_32F)
     ncc = cv2.matchTemplate(region, template, cv2.TM_CCOEFF_NORMED)
     iy, ix = np.unravel_index(int(np.argmax(ncc)), ncc.shape)
     interior = 0 < ix < 2 * search and 0 < iy < 2 * search

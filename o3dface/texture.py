@@ -84,21 +84,20 @@ def cylindrical_texture(mesh: o3d.geometry.TriangleMesh, cameras: Cameras, image
     local = head_frame.inverse().apply(vertices)
     y_range = (local[:, 1].min(), local[:, 1].max())
     scene = mesh_scene(mesh)
-    points, normals, hit = _texel_points(scene, head_frame, y_range, params.size)
-    texels = np.flatnonzero(hit.ravel())
-    points, normals = points.reshape(-1, 3)[texels], normals.reshape(-1, 3)[texels]
-    total = np.zeros((hit.size, 3))
-    weight = np.zeros(hit.size)
+    texels, points, normals = _texel_points(scene, head_frame, y_range, params.size)
+    total = np.zeros((params.size * params.size, 3))
+    weight = np.zeros(params.size * params.size)
     contribution = lambda name: _view_contribution(scene, cameras, name, images[name], points, normals, params)
     for group in in_groups(views):  # a few views at once, added in their order (the same sums every run)
         for seen, w, colour in in_parallel(contribution, group):
             total[texels[seen]] += w[:, None] * colour
             weight[texels[seen]] += w
-    total, weight = total.reshape(params.size, params.size, 3), weight.reshape(params.size, params.size)
+    weight = weight.reshape(params.size, params.size)
     covered = weight > 1e-6
-    texture = np.where(covered[..., None], total / np.maximum(weight, 1e-12)[..., None], 0.0)
-    confidence = np.clip(weight / params.min_weight, 0.0, 1.0)
-    texture = _fill_uncovered(texture.astype(np.float32), confidence, _skin(texture, confidence, params.skin_sigmas))
+    texture = (total.reshape(params.size, params.size, 3) / np.maximum(weight, 1e-12)[..., None]).astype(np.float32)
+    del total  # float32 from here on: the fill's pyramid and blends are the stage's largest arrays
+    confidence = np.clip(weight / params.min_weight, 0.0, 1.0).astype(np.float32)
+    texture = _fill_uncovered(texture, confidence, _skin(texture, confidence, params.skin_sigmas))
     out = o3d.geometry.TriangleMesh(mesh)
     out.triangle_uvs = o3d.utility.Vector2dVector(_triangle_uvs(local, np.asarray(mesh.triangles), y_range))
     upright = np.clip(np.rint(texture), 0, 255).astype(np.uint8)
@@ -110,23 +109,23 @@ def cylindrical_texture(mesh: o3d.geometry.TriangleMesh, cameras: Cameras, image
 
 
 def _texel_points(scene, head_frame: Similarity, y_range, size: int):
-    """Cast a ray outwards from the axis for every texel: (size, size, 3) points and
-    normals in the mesh frame, and the hit mask."""
-    u = (np.arange(size) + 0.5) / size
-    v = (np.arange(size) + 0.5) / size
-    theta = 2 * np.pi * u - np.pi                      # 0 at the face (+Z), seam at the back
-    height = y_range[1] - v * (y_range[1] - y_range[0])  # row 0 at the top of the head
-    T, H = np.meshgrid(theta, height)
-    origin_local = np.stack([np.zeros_like(T), H, np.zeros_like(T)], axis=-1).reshape(-1, 3)
-    dir_local = np.stack([np.sin(T), np.zeros_like(T), np.cos(T)], axis=-1).reshape(-1, 3)
-    origin = head_frame.apply(origin_local)
-    direction = dir_local @ head_frame.R.T
-    ans = scene.cast_rays(float_tensor(np.hstack([origin, direction])))
-    t_hit = ans["t_hit"].numpy().astype(float)
-    hit = np.isfinite(t_hit)
-    points = origin + np.where(hit, t_hit, 0.0)[:, None] * direction
-    normals = ans["primitive_normals"].numpy().astype(float)
-    return points.reshape(size, size, 3), normals.reshape(size, size, 3), hit.reshape(size, size)
+    """Cast a ray outwards from the axis for every texel: the flat indices (k,) of the
+    texels whose ray hits the mesh, and the (k, 3) float32 points and normals hit, in the
+    mesh frame (float32 as the ray casts take them: each view's arrays over them are the
+    stage's largest). A ray's origin depends on its row alone and its direction on its column, so
+    the rays are assembled in float32 by broadcasting (24 MB at 1024², not 200)."""
+    theta = 2 * np.pi * (np.arange(size) + 0.5) / size - np.pi                       # 0 at the face (+Z), seam at the back
+    height = y_range[1] - (np.arange(size) + 0.5) / size * (y_range[1] - y_range[0])  # row 0 at the top of the head
+    origin = head_frame.apply(np.outer(height, [0.0, 1.0, 0.0]))                       # (size, 3) per row
+    direction = np.outer(np.sin(theta), head_frame.R[:, 0]) + np.outer(np.cos(theta), head_frame.R[:, 2])  # per column
+    rays = np.empty((size, size, 6), np.float32)
+    rays[..., :3], rays[..., 3:] = origin[:, None, :], direction[None, :, :]
+    ans = scene.cast_rays(float_tensor(rays.reshape(-1, 6)))
+    t_hit = ans["t_hit"].numpy()
+    texels = np.flatnonzero(np.isfinite(t_hit))
+    row, column = np.divmod(texels, size)
+    points = (origin[row] + t_hit[texels, None].astype(float) * direction[column]).astype(np.float32)
+    return texels, points, ans["primitive_normals"].numpy()[texels]
 
 
 def _view_contribution(scene, cameras: Cameras, name: str, image: np.ndarray, points, normals, params):

@@ -32,6 +32,9 @@ from .errors import InputError
 from .parallel import in_parallel
 
 
+REFINE_CHUNK = 1024  # sightings re-measured at once: the patch arrays stay a few MB however many views see them
+
+
 @dataclass(frozen=True)
 class TrackingParams:
     """Corners: `max_corners` per view, Harris response above `quality` x the strongest,
@@ -117,14 +120,14 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
                  scale: float = 1.0) -> tuple[np.ndarray, TrackingReport]:
     """Follow corners through views in turning order.
 
-    grey: per view (h, w) float32 grey image; s1_xy: per view {label: (2,) pixels} of the
+    grey: per view (h, w) grey image (uint8 or float32); s1_xy: per view {label: (2,) pixels} of the
     S1 points. Returns positions (n_tracks, n_views, 2) float64 pixels, NaN where a track
     is not seen, every track seen in two views or more, strongest corner first (its Harris
     response relative to its view's strongest), and the report. Views are seeded
     from the middle outwards: each seeds the corners not already near a track's sighting
     there and follows them towards both ends of the turn."""
     params.check()
-    images = normalised_contrast([_presmoothed(g, params, scale) for g in grey], params.contrast_px * scale)
+    images = normalised_contrast((_presmoothed(g, params, scale) for g in grey), params.contrast_px * scale)
     masks = [face_mask(g.shape, xy, params.margin) for g, xy in zip(grey, s1_xy)]
     n = len(images)
     positions, seeds, strength = np.full((0, n, 2), np.nan), np.zeros(0, np.int64), np.zeros(0)
@@ -399,22 +402,32 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
             pool = np.flatnonzero(np.isfinite(positions[:, s, 0]) & np.isfinite(positions[:, u, 0]))
             A = _local_affine(positions[pool, s], positions[pool, u], positions[both, s], params.refine_neighbours)
             template = _sample(np.float32(images[s]), positions[both, s][:, None] + grid[None])[..., 0]
-            xu = positions[both, u].copy()
-            active = np.arange(len(both))
-            for _ in range(params.refine_iterations):  # a point stops once its steps are below 1e-3 px
-                sampled = _sample(stack, _warped(grid, xu[active], A[active]))
-                shift, dA = design.step(sampled[..., 0], sampled[..., 1], sampled[..., 2], template[active])
-                xu[active] += shift
-                A[active] += dA
-                active = active[np.abs(shift).max(axis=1) >= 1e-3]
-                if not len(active):
-                    break
-            ncc = _ncc(_sample(stack, _warped(grid, xu, A))[..., 0], template)
+            xu, ncc = positions[both, u].copy(), np.empty(len(both))
+            for chunk in np.array_split(np.arange(len(both)), -(-len(both) // REFINE_CHUNK)):
+                xu[chunk], ncc[chunk] = _fitted(stack, template[chunk], xu[chunk], A[chunk], grid, design,
+                                                params.refine_iterations)
             good = (np.linalg.norm(xu - positions[both, u], axis=1) <= params.max_refine_px * scale) & (ncc >= params.min_ncc)
             out[both, u] = np.where(good[:, None], xu, np.nan)
 
     in_parallel(measure_in, range(n_views))  # each view's sightings are its own column of `out`
     return out
+
+
+def _fitted(stack, template, x, A, grid, design: "_GaussNewtonDesign", iterations: int):
+    """The affine Lucas-Kanade fit of the `template` patches (n, k) in `stack` (grey,
+    d/dx, d/dy), started at x (n, 2), A (n, 2, 2): the positions (n, 2) and the final NCC
+    (n,). A point stops once its steps are below 1e-3 px."""
+    x, A = x.copy(), A.copy()
+    active = np.arange(len(x))
+    for _ in range(iterations):
+        sampled = _sample(stack, _warped(grid, x[active], A[active]))
+        shift, dA = design.step(sampled[..., 0], sampled[..., 1], sampled[..., 2], template[active])
+        x[active] += shift
+        A[active] += dA
+        active = active[np.abs(shift).max(axis=1) >= 1e-3]
+        if not len(active):
+            break
+    return x, _ncc(_sample(stack, _warped(grid, x, A))[..., 0], template)
 
 
 def _local_affine(src, dst, at, k: int) -> np.ndarray:
