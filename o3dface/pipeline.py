@@ -43,7 +43,12 @@ OUTPUT_NAMES = ("head.obj", "head.mtl", "head_texture.png", "head.ply", "head.gl
 @dataclass(frozen=True)
 class ReconstructParams:
     """generic: "coarse", "dense" or a mesh path; max_point_error_px: S2 points whose
-    reprojection error exceeds it are left out of the deformation; labelled: how S1 is
+    reprojection error exceeds it are left out of the deformation, and so are those whose
+    rays from the first and last views that see them meet at less than min_s2_angle_deg
+    (their depth is loose: with dense views, points seen over a step or two; measured on
+    the sample over ±40°, face RMS at 17 views 0.0047 -> 0.0042, and on a photo-like
+    capture 0.0113 -> 0.0073 at 17 views, 0.0122 -> 0.0116 at 33; 9 views keep every
+    point; 8° did worse on the plain 17 views, 0.0056); labelled: how S1 is
     triangulated from the calibrated cameras (`calib.labelled`). With S2 matched
     (`features.s2 = "match"`), the corners are sought in the S1 hull grown by 0.45 (up
     onto the forehead and out to the face's sides) down to 3e-4 x the strongest
@@ -55,6 +60,7 @@ class ReconstructParams:
     deform: DeformParams = field(default_factory=DeformParams)
     texture: TextureParams = field(default_factory=TextureParams)
     max_point_error_px: float = 2.0
+    min_s2_angle_deg: float = 5.0
     labelled: LabelledParams = LabelledParams()
 
 
@@ -103,7 +109,8 @@ def reconstruct(images, features, generic: str | None = None, *,
         say(f"warning: {warning}")
     cameras = calibrated_cameras(calibration, tracks.views, _size(photos))
     s1, s2, sightings = _points(calibration, tracks, _size(photos), params)
-    deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px, params.labelled),
+    deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px, params.min_s2_angle_deg,
+                                   params.labelled),
                    lambda: _deform(generic_head, s1, s2, params.deform), _describe_deformation)
     vertices, triangles, deform_report = deformed
     mesh = make_mesh(vertices, triangles)
@@ -202,12 +209,33 @@ def _points(calibration, tracks, size, params: ReconstructParams
     s1 = {label: labelled.points[i] for i, label in enumerate(names) if found[i]}
     unlabelled = np.arange(len(X)) >= len(names)
     keep = unlabelled & np.isfinite(X).all(axis=1) & (np.nan_to_num(err, nan=np.inf) <= params.max_point_error_px)
+    inlying = seen.select(calibration.inliers)
+    keep[keep] &= triangulation_angles(X, calibration.R, calibration.t, inlying)[keep] >= params.min_s2_angle_deg
     if len(s1) < 4:
         raise DegenerateInputError("features", f"only {len(s1)} labelled points were reconstructed; need 4")
     index = np.full(len(X), -1)
     index[np.flatnonzero(found)], index[keep] = np.arange(len(s1)), len(s1) + np.arange(int(keep.sum()))
     used = np.where(seen.track < len(names), labelled.inliers, calibration.inliers) & (index[seen.track] >= 0)
     return s1, X[keep], Observations(seen.view[used], index[seen.track[used]], seen.xy[used])
+
+
+def triangulation_angles(points: np.ndarray, R: np.ndarray, t: np.ndarray, sightings: Observations) -> np.ndarray:
+    """(m,) degrees: for each point (m, 3) the angle between the rays to it from the
+    first and the last of the views (in turning order) that see it in `sightings`; 0 for
+    a point seen once or not at all."""
+    centres = -np.einsum("vji,vj->vi", R, t)
+    n = len(points)
+    first = np.full(n, np.iinfo(np.int64).max)
+    last = np.full(n, -1)
+    np.minimum.at(first, sightings.track, sightings.view)
+    np.maximum.at(last, sightings.track, sightings.view)
+    seen = (last > first) & np.isfinite(points).all(axis=1)
+    a = points[seen] - centres[first[seen]]
+    b = points[seen] - centres[last[seen]]
+    cosine = np.einsum("ij,ij->i", a, b) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+    angles = np.zeros(n)
+    angles[seen] = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+    return angles
 
 
 def _deform(generic, s1, s2, params):

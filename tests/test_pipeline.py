@@ -162,3 +162,17 @@ def test_a_run_killed_while_writing_leaves_no_half_written_output(run):
     assert resumed.stderr.count("resumed from") == 4
     assert read_mesh(out / "head.obj").has_textures()
     assert not [p.name for p in out.glob(".*") if p.is_file()], "a re-run clears the killed run's temporaries"
+
+
+def test_triangulation_angle_is_the_angle_between_the_first_and_last_rays():
+    from scipy.spatial.transform import Rotation
+    from o3dface.calib.observations import Observations
+    from o3dface.pipeline import triangulation_angles
+    R = Rotation.from_euler("y", [[-10.0], [0.0], [10.0]], degrees=True).as_matrix()
+    t = np.tile([0.0, 0.0, 2.0], (3, 1))  # each camera 2 units from the origin, looking at it
+    points = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [np.nan, 0.0, 0.0]])
+    sightings = Observations.from_arrays(np.array([0, 1, 2, 1, 0, 2]), np.array([0, 0, 0, 1, 2, 2]),
+                                         np.zeros((6, 2)))
+    angles = triangulation_angles(points, R, t, sightings)
+    assert angles[0] == pytest.approx(20.0)
+    assert angles[1] == 0.0 and angles[2] == 0.0  # seen once; not reconstructed
