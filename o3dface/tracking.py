@@ -23,6 +23,7 @@ and scaled with max(w, h) / 1024 (`scale`).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Iterable
 
 import cv2
 import numpy as np
@@ -65,10 +66,11 @@ class TrackingParams:
     0.0181 -> 0.0091, and clean renders no worse (sample 0.0049 -> 0.0049, ict:1 0.0055 ->
     0.0048, 7 views of 512² over ±30° 0.0141 -> 0.0085); 0.7 and 1.4 px did no better. A
     noise estimate cannot decide where to smooth: JPEG removes the fine-scale noise it
-    reads (0.42 grey levels on the photo preset, 0.34 on a clean render). static_px: a track whose sightings all lie
-    within this distance of its first while the S1 clicks of those views moved at least
-    ten times as far is the room behind the head (a fixed camera sees the background
-    still), not the face; measured on ict:1 under the photo preset: 184 of 4,500 tracks."""
+    reads (0.42 grey levels on the photo preset, 0.34 on a clean render). static_px: a
+    track whose sightings all lie within this distance of its first while the S1 clicks
+    of those views moved at least ten times as far is the room behind the head (a fixed
+    camera sees the background still), not the face; measured on ict:1 under the photo
+    preset: 184 of 4,500 tracks."""
     max_corners: int = 4000
     quality: float = 1e-4
     min_distance_px: float = 4.0
@@ -120,8 +122,8 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
                  scale: float = 1.0) -> tuple[np.ndarray, TrackingReport]:
     """Follow corners through views in turning order.
 
-    grey: per view (h, w) grey image (uint8 or float32); s1_xy: per view {label: (2,) pixels} of the
-    S1 points. Returns positions (n_tracks, n_views, 2) float64 pixels, NaN where a track
+    grey: per view (h, w) grey image (uint8 or float32); s1_xy: per view {label: (2,)
+    pixels} of the S1 points. Returns positions (n_tracks, n_views, 2) float64 pixels, NaN where a track
     is not seen, every track seen in two views or more, strongest corner first (its Harris
     response relative to its view's strongest), and the report. Views are seeded
     from the middle outwards: each seeds the corners not already near a track's sighting
@@ -286,7 +288,7 @@ def _presmoothed(grey: np.ndarray, params: TrackingParams, scale: float) -> np.n
     return cv2.GaussianBlur(np.asarray(grey, np.float32), (0, 0), params.presmooth_px * scale)
 
 
-def normalised_contrast(grey: list, sigma_px: float, gain: float = 40.0, floor: float = 2.0) -> list:
+def normalised_contrast(grey: Iterable, sigma_px: float, gain: float = 40.0, floor: float = 2.0) -> list:
     """uint8 grey images after local contrast normalisation, (I - μ) / (σ + floor) about
     mid-grey, with μ and σ the Gaussian-weighted (std `sigma_px`) local mean and standard
     deviation: smooth shading and exposure drop out, fine texture stays, at one contrast
