@@ -184,12 +184,11 @@ def add_calibrate(commands) -> None:
 
 
 def run_calibrate(args) -> int:
-    from .calib.calibrate import calibrate
     from .features import build_tracks
     from .io import jsonable, read_features, refuse_overwrite, write_cameras, write_point_cloud
     from dataclasses import replace
     from .io import image_folder
-    from .pipeline import ReconstructParams, calibrated_cameras, calibration_warnings, load_images
+    from .pipeline import ReconstructParams, calibrate_tracks, calibrated_cameras, calibration_warnings, load_images
     params = ReconstructParams()
     params = replace(params, calibration=calibration_params(args, params.calibration))
     if args.free_principal_point:
@@ -203,8 +202,7 @@ def run_calibrate(args) -> int:
     size = next(iter(photos.values())).shape[1::-1]
     clicks = read_features(features, image_size=tuple(size), views=list(photos))
     tracks = build_tracks(photos, clicks, params.features)
-    calibration = calibrate(tracks.observations(), tuple(size), params=params.calibration,
-                            suspect=tracks.expression_tracks())
+    calibration = calibrate_tracks(tracks, tuple(size), params.calibration)
     warnings = calibration_warnings(calibration)
     for warning in warnings:
         print(f"warning: {warning}", file=sys.stderr)

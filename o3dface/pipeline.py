@@ -25,7 +25,7 @@ from .calib.labelled import LabelledParams, triangulate_labelled
 from .calib.observations import Observations
 from .deform import DeformParams, deform
 from .errors import DegenerateInputError, InputError
-from .features import MatchParams, TrackParams, build_tracks
+from .features import MatchParams, TrackParams, Tracks, build_tracks
 from .filters.quality import make_mesh
 from .head import load_generic
 from .labels import BAND_BOUNDARIES
@@ -100,8 +100,7 @@ def reconstruct(images, features, generic: str | None = None, *,
     tracks = run("features", (params.features,), lambda: build_tracks(photos, clicks, params.features),
                  _describe_tracks)
     calibration = run("calibration", (params.calibration,),
-                      lambda: calibrate(tracks.observations(), _size(photos), params=params.calibration,
-                                        suspect=tracks.expression_tracks()),
+                      lambda: calibrate_tracks(tracks, _size(photos), params.calibration),
                       lambda c: f"K f={c.K[0, 0]:.1f} px (from the {c.report.focal_source}), RMSE {c.rmse:.2f} px, "
                                 f"{c.report.n_points} points")
     warnings = calibration_warnings(calibration)
@@ -125,6 +124,13 @@ def reconstruct(images, features, generic: str | None = None, *,
     landmarks = {k: vertices[i] for k, i in deform_report.labels.items()}
     return Result(_textured_mesh(textured), cameras, s1, s2, landmarks, deform_report.head_frame, report,
                   sightings, photos)
+
+
+def calibrate_tracks(tracks: Tracks, size: tuple[int, int], params: CalibrationParams) -> Calibration:
+    """The calibration of `tracks` (`features.build_tracks`) in images of `size` (w, h),
+    the lips and jaw (`Tracks.expression_tracks`) held out unless they turn out rigid:
+    the one place `reconstruct` and `o3dface calibrate` both calibrate through."""
+    return calibrate(tracks.observations(), size, params=params, suspect=tracks.expression_tracks())
 
 
 def calibration_warnings(calibration: Calibration) -> list[str]:

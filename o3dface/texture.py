@@ -113,7 +113,8 @@ def _texel_points(scene, head_frame: Similarity, y_range, size: int):
     texels whose ray hits the mesh, and the (k, 3) float32 points and normals hit, in the
     mesh frame (float32 as the ray casts take them: each view's arrays over them are the
     stage's largest). A ray's origin depends on its row alone and its direction on its
-    column, so the rays are assembled in float32 by broadcasting (24 MB at 1024², not 200)."""
+    column, so the rays are assembled in float32 by broadcasting (24 MB at 1024², where the
+    float64 intermediates of a meshgrid took about 170)."""
     theta = 2 * np.pi * (np.arange(size) + 0.5) / size - np.pi                       # 0 at the face (+Z), seam at the back
     height = y_range[1] - (np.arange(size) + 0.5) / size * (y_range[1] - y_range[0])  # row 0 at the top of the head
     origin = head_frame.apply(np.outer(height, [0.0, 1.0, 0.0]))                       # (size, 3) per row
