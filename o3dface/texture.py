@@ -133,16 +133,18 @@ def _view_contribution(scene, cameras: Cameras, name: str, image: np.ndarray, po
     """What view `name` gives the texels at `points` (n, 3) with `normals` (n, 3): the
     indices of those it sees, their weights and (., 3) colours."""
     view = cameras.views[name]
-    to_camera = view.centre - points
-    distance = np.linalg.norm(to_camera, axis=1)
+    centre = view.centre.astype(np.float32)  # float32 as the points: half the memory traffic
+    to_camera = centre - points
+    distance = np.sqrt(np.einsum("ij,ij->i", to_camera, to_camera))
     cosine = np.einsum("ij,ij->i", normals, to_camera) / np.maximum(distance, 1e-12)
     facing = np.flatnonzero(cosine > params.min_cosine)
     pixels = cameras.project(name, points[facing])
     h, w = image.shape[:2]
     inside = (pixels[:, 0] >= 0) & (pixels[:, 0] <= w - 1) & (pixels[:, 1] >= 0) & (pixels[:, 1] <= h - 1)
     candidate, pixels = facing[inside], pixels[inside]
-    rays = np.hstack([np.repeat(view.centre[None], len(candidate), 0), -to_camera[candidate] / distance[candidate, None]])
-    first = scene.cast_rays(float_tensor(rays))["t_hit"].numpy().astype(float)
+    rays = np.empty((len(candidate), 6), np.float32)
+    rays[:, :3], rays[:, 3:] = centre, -to_camera[candidate] / distance[candidate, None]
+    first = scene.cast_rays(float_tensor(rays))["t_hit"].numpy()
     visible = np.abs(first - distance[candidate]) <= params.depth_tolerance * distance[candidate]
     seen, pixels = candidate[visible], pixels[visible]
     edge = _silhouette_distance(scene, cameras, name, (w, h), head_mask(image, params.background_tolerance))

@@ -106,10 +106,12 @@ def edge_faces(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
     """Undirected edges and their use: (e, 2) sorted vertex pairs, (3m,) edge index of
     each directed triangle edge (edge i of triangle f at row 3f + i, from corner i to
     corner i+1), and (e,) number of triangles on each edge."""
-    directed = np.stack([triangles, np.roll(triangles, -1, axis=1)], axis=2).reshape(-1, 2)
-    keys = np.sort(directed, axis=1)
-    edges, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    return edges, inverse.ravel(), counts
+    directed = np.stack([triangles, np.roll(triangles, -1, axis=1)], axis=2).reshape(-1, 2).astype(np.int64)
+    low, high = directed.min(axis=1), directed.max(axis=1)
+    base = int(high.max(initial=0)) + 1
+    # one integer a pair orders as the pairs do, and np.unique on integers is ~10x its axis=0 form
+    keys, inverse, counts = np.unique(low * base + high, return_inverse=True, return_counts=True)
+    return np.stack(np.divmod(keys, base), axis=1).astype(triangles.dtype), inverse.ravel(), counts
 
 
 def is_oriented(triangles: np.ndarray) -> bool:
