@@ -53,6 +53,14 @@ class TrackingParams:
     the S1 hull grown by 0.6: more points on weak skin texture (forehead, cheeks), where
     the deformation otherwise keeps the generic head's shape (the demo's face RMS against
     the scan, aligned by the cameras: 0.0117 with 3e-4, 6 px, 0.45; 0.0057 with these).
+    forehead: the region also reaches the outer eye corners raised by this x the
+    mouth-to-eyes distance, the upper forehead the grown hull leaves out (it ends about
+    0.9 x that distance above the eyes, and there the generic head's forehead stayed).
+    Measured (9 views, ±40°, 1024², face RMS aligned by the cameras), 0 -> 1.2 -> 1.6:
+    sample 0.0049 -> 0.0034 -> 0.0035, ict:101 0.0163 -> 0.0101 -> 0.0097, ict:109
+    0.0104 -> 0.0031 -> 0.0032, ict:105 0.0079 -> 0.0061 -> 0.0059, ict:103 0.0040 ->
+    0.0029 -> 0.0030, ict:100 0.0089 -> 0.0089 -> 0.0087 (its lips part: the rest of
+    its error); under the photo preset the sample 0.0103 -> 0.0077 (1.6).
     contrast_px: the images are tracked after local contrast normalisation in a Gaussian
     window of this std (`normalised_contrast`): shading from a light fixed in the room
     changes from view to view and is smooth, skin texture is fine. Measured on the sample
@@ -77,6 +85,7 @@ class TrackingParams:
     block_px: int = 5
     harris_k: float = 0.04
     margin: float = 0.6
+    forehead: float = 1.6
     window_px: int = 21
     levels: int = 3
     max_back_px: float = 0.3
@@ -130,7 +139,7 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
     there and follows them towards both ends of the turn."""
     params.check()
     images = normalised_contrast((_presmoothed(g, params, scale) for g in grey), params.contrast_px * scale)
-    masks = [face_mask(g.shape, xy, params.margin) for g, xy in zip(grey, s1_xy)]
+    masks = [face_mask(g.shape, xy, params.margin, params.forehead) for g, xy in zip(grey, s1_xy)]
     n = len(images)
     positions, seeds, strength = np.full((0, n, 2), np.nan), np.zeros(0, np.int64), np.zeros(0)
     seeded, steps, followed, kept = [], [], [], []
@@ -186,9 +195,10 @@ def static_tracks(positions: np.ndarray, s1_xy: list, still_px: float) -> np.nda
 
 
 # ---------------------------------------------------------------- shared S2 primitives
-def face_mask(shape: tuple, s1_xy: dict, margin: float) -> np.ndarray:
+def face_mask(shape: tuple, s1_xy: dict, margin: float, forehead: float = 0.0) -> np.ndarray:
     """(h, w) uint8 mask: the convex hull of a view's S1 points {label: (2,)} grown by
-    `margin` x its size (empty with fewer than three points). A hidden chin (a camera
+    `margin` x its size (empty with fewer than three points), and of the outer eye corners
+    raised by `forehead` x the mouth-to-eyes vector (`_forehead`). A hidden chin (a camera
     above eye level hides it) is put where the face's proportions place it
     (`_completed_chin`), so the region does not shrink up off the forehead without it."""
     xy = np.array(list(_completed_chin(s1_xy).values()), float).reshape(-1, 2)
@@ -196,9 +206,21 @@ def face_mask(shape: tuple, s1_xy: dict, margin: float) -> np.ndarray:
     if len(xy) < 3:
         return mask
     centre = xy.mean(axis=0)
-    grown = centre + (xy - centre) * (1.0 + 2.0 * margin)
+    grown = np.vstack([centre + (xy - centre) * (1.0 + 2.0 * margin), _forehead(s1_xy, forehead)])
     hull = cv2.convexHull(np.round(grown).astype(np.int32))
     return cv2.fillConvexPoly(mask, hull, 255)
+
+
+def _forehead(s1_xy: dict, height: float) -> np.ndarray:
+    """(k, 2): the outer eye corners of a view moved up the face by `height` x the vector
+    from the mouth corners' midpoint to the eye corners' (none without eyes or mouth)."""
+    eyes = [s1_xy[k] for k in ("right_eye_outer", "right_eye_inner", "left_eye_inner", "left_eye_outer") if k in s1_xy]
+    mouth = [s1_xy[k] for k in ("mouth_right", "mouth_left") if k in s1_xy]
+    outer = [s1_xy[k] for k in ("right_eye_outer", "left_eye_outer") if k in s1_xy]
+    if height <= 0 or not eyes or not mouth or not outer:
+        return np.empty((0, 2))
+    up = np.mean(eyes, axis=0) - np.mean(mouth, axis=0)
+    return np.array(outer, float) + height * up
 
 
 CHIN_BELOW_MOUTH = 0.65  # the chin below the mouth, over the eye-to-mouth distance (sample 0.71, ICT 0.59-0.65)
