@@ -159,7 +159,8 @@ def _reconstruct(folder: Path, features: Path | None, generic: str, out: Path, r
     from .pipeline import ReconstructParams, load_images, reconstruct, write_outputs
     protect = (folder,) if features is None else (folder, features)
     refuse_overwrite(out, protect)
-    clicks, photos = s1_for_photos(load_images(image_folder(folder)), features, folder, say)
+    photos = load_images(image_folder(folder))
+    clicks = s1_for_photos(photos, features, folder, say)
     result = reconstruct(photos, clicks, generic, params=params or ReconstructParams(), cache_dir=out / ".stages",
                          resume=resume, progress=say)
     return write_outputs(result, out, protect)

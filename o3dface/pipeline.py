@@ -28,8 +28,9 @@ from .errors import DegenerateInputError, InputError
 from .features import MatchParams, TrackParams, Tracks, build_tracks
 from .filters.quality import make_mesh
 from .head import load_generic
-from .labels import BAND_BOUNDARIES
+from .labels import BAND_BOUNDARIES, LABELS
 from .landmarks.sanity import check_s1
+from .landmarks.surface import nose_tip_on_points
 from .io import Cameras, Features, View, read_features, read_images
 from .texture import TextureParams, cylindrical_texture
 from .transforms import Similarity
@@ -95,6 +96,10 @@ def reconstruct(images, features, generic: str | None = None, *,
         features, image_size=_size(photos), views=list(photos))
     _check_labels(clicks, features)
     check_s1(clicks, features if not isinstance(features, Features) else "features")
+    unseen = sorted(set(photos) - set(clicks.views()))
+    if unseen:  # no face found there: nothing could place its camera
+        say(f"no labelled point in {', '.join(unseen)}: left out")
+        photos = {name: image for name, image in photos.items() if name not in unseen}
     generic_head = load_generic(params.generic)
     run = _StageRunner(cache_dir, resume, say, _fingerprint(photos, clicks))
     tracks = run("features", (params.features,), lambda: build_tracks(photos, clicks, params.features),
@@ -108,6 +113,7 @@ def reconstruct(images, features, generic: str | None = None, *,
         say(f"warning: {warning}")
     cameras = calibrated_cameras(calibration, tracks.views, _size(photos))
     s1, s2, sightings = _points(calibration, tracks, _size(photos), params)
+    s1, placed = _detected_on_surface(s1, s2, calibration, clicks)
     deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px, params.min_s2_angle_deg,
                                    params.labelled),
                    lambda: _deform(generic_head, s1, s2, params.deform), _describe_deformation)
@@ -118,7 +124,7 @@ def reconstruct(images, features, generic: str | None = None, *,
                                    lambda t: f"{t[1].views_used} views, {t[1].texels_covered} texels seen")
     report = {"stages": run.timings, "s1_source": clicks.source or "clicks", "features": tracks.report,
               "calibration": calibration.report, "calibration_rmse_px": calibration.rmse, "warnings": warnings,
-              "s1_points": len(s1),
+              "s1_points": len(s1), "s1_on_surface": placed,
               "s2_points": len(s2),
               "deformation": deform_report.summary(), "texture": texture_report}
     landmarks = {k: vertices[i] for k, i in deform_report.labels.items()}
@@ -223,6 +229,17 @@ def _points(calibration, tracks, size, params: ReconstructParams
     index[np.flatnonzero(found)], index[keep] = np.arange(len(s1)), len(s1) + np.arange(int(keep.sum()))
     used = np.where(seen.track < len(names), labelled.inliers, calibration.inliers) & (index[seen.track] >= 0)
     return s1, X[keep], Observations(seen.view[used], index[seen.track[used]], seen.xy[used])
+
+
+def _detected_on_surface(s1, s2, calibration, clicks: Features) -> tuple[dict, dict]:
+    """S1 with a detected nose tip moved onto the S2 points (`landmarks.surface`), and
+    {label: distance moved} for what moved; clicked labels stay as triangulated."""
+    source = clicks.source or {}
+    if "detector" not in source or "nose_tip" not in source.get("labels", LABELS):
+        return s1, {}
+    centres = -np.einsum("vji,vj->vi", calibration.R, calibration.t)
+    placed, moved = nose_tip_on_points(s1, s2, centres)
+    return placed, ({} if moved is None else {"nose_tip": moved})
 
 
 def triangulation_angles(points: np.ndarray, R: np.ndarray, t: np.ndarray, sightings: Observations) -> np.ndarray:

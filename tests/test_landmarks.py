@@ -10,7 +10,7 @@ import pytest
 
 from o3dface.cli import main
 from o3dface.errors import InputError, SchemaError
-from o3dface.io import Features, read_features, read_image, write_features
+from o3dface.io import Features, read_cameras, read_features, read_image, read_landmarks, write_features
 from o3dface.labels import LABELS
 from o3dface.landmarks import check_s1, complete_features
 from o3dface.raycasting import mesh_scene
@@ -108,6 +108,43 @@ def test_reconstruct_refuses_swapped_eye_corners_before_calibration(subjects):
         reconstruct(images, features, progress=lambda m: None)
 
 
+# ---------------------------------------------------------------- the nose tip on the S2 points
+def _face_with_a_nose(rng):
+    """S1 of a face looking at +z, its mouth corners in front of its eyes as on a head
+    (the eyes-mouth plane's normal 15° above +z), and S2 points on the z = 0 plane with a
+    nose: a bump of height 2 whose apex is at (0, -1, 2)."""
+    ahead = 4.0 * np.tan(np.radians(15.0))
+    s1 = {"right_eye_outer": np.array([-2.0, 1.0, 0.0]), "left_eye_outer": np.array([2.0, 1.0, 0.0]),
+          "mouth_right": np.array([-1.0, -3.0, ahead]), "mouth_left": np.array([1.0, -3.0, ahead])}
+    xy = rng.uniform(-4, 4, (16000, 2))
+    z = 2.0 * np.exp(-((xy[:, 0] ** 2 + (xy[:, 1] + 1) ** 2) / 0.5))
+    return s1, np.column_stack([xy, z + rng.normal(0, 0.01, len(z))])
+
+
+def test_a_detected_nose_tip_moves_to_the_most_forward_points_near_it():
+    from o3dface.landmarks.surface import nose_tip_on_points
+    s1, s2 = _face_with_a_nose(np.random.default_rng(0))
+    off = {**s1, "nose_tip": np.array([0.3, -1.4, 3.5])}  # beside the apex and far in front of it
+    for cameras_z in (10.0, -10.0):  # the face's direction comes from where the cameras are
+        centres = np.array([[-5.0, 0.0, cameras_z], [5.0, 0.0, cameras_z]])
+        surface, face = s2 * [1, 1, np.sign(cameras_z)], {k: v * [1, 1, np.sign(cameras_z)] for k, v in off.items()}
+        placed, moved = nose_tip_on_points(face, surface, centres)
+        assert np.linalg.norm(placed["nose_tip"] - [0.0, -1.0, 2.0 * np.sign(cameras_z)]) < 0.1
+        assert moved == pytest.approx(np.linalg.norm(placed["nose_tip"] - face["nose_tip"]))
+        assert all(np.array_equal(placed[k], face[k]) for k in s1)
+
+
+def test_the_nose_tip_stays_without_points_near_it_or_a_label_the_face_s_direction_needs():
+    from o3dface.landmarks.surface import nose_tip_on_points
+    s1, s2 = _face_with_a_nose(np.random.default_rng(1))
+    s1 = {**s1, "nose_tip": np.array([0.0, -1.0, 2.0])}
+    far = s2[np.linalg.norm(s2[:, :2] - [0.0, -1.0], axis=1) > 2.0]
+    centres = np.array([[0.0, 0.0, 10.0]])
+    assert nose_tip_on_points(s1, far, centres) == (s1, None)
+    without_mouth = {k: v for k, v in s1.items() if k != "mouth_left"}
+    assert nose_tip_on_points(without_mouth, s2, centres) == (without_mouth, None)
+
+
 # ---------------------------------------------------------------- the detector
 @pytest.fixture(scope="module")
 def rendered_sample(tmp_path_factory, subjects):
@@ -171,3 +208,29 @@ def test_a_complete_features_json_wins_over_detection(rendered_sample, tmp_path,
     given = read_features(rendered_sample / "features.json")
     assert seen["features"].source is None
     assert {l: sorted(pv) for l, pv in seen["features"].points.items()} == {l: sorted(pv) for l, pv in given.points.items()}
+
+
+def test_without_clicks_the_nose_tip_is_placed_on_the_face_nearer_the_truth(rendered_sample):
+    """End to end from the photographs alone: the nose tip the deformation is given lies
+    nearer the true one than the detections' triangulation (aligned by the cameras)."""
+    from o3dface.landmarks import find_landmarks
+    from o3dface.pipeline import reconstruct
+    from o3dface.transforms import fit_similarity
+    images = {p.name: read_image(p) for p in sorted((rendered_sample / "images").glob("*.png"))}
+    detected, _ = find_landmarks(images)
+    result = reconstruct(images, detected, progress=lambda m: None)
+    moved = result.report["s1_on_surface"]["nose_tip"]
+    truth, true_tip = read_cameras(rendered_sample / "cameras.json"), read_landmarks(rendered_sample / "landmarks.json")
+    views = sorted(result.cameras.views)
+    to_truth = fit_similarity(np.array([result.cameras.views[v].centre for v in views]),
+                              np.array([truth.views[v].centre for v in views]))
+    seen = detected.points["nose_tip"]
+    rows = np.concatenate([[xy[0] * P[2] - P[0], xy[1] * P[2] - P[1]]
+                           for v, xy in seen.items() for P in [result.cameras.projection(v)]])
+    triangulated = np.linalg.svd(rows)[2][-1]
+    triangulated = triangulated[:3] / triangulated[3]
+    tip = true_tip.points["nose_tip"]
+    error = lambda x: np.linalg.norm(to_truth.apply(x[None])[0] - tip) / true_tip.head_height
+    assert moved > 0 and error(result.s1["nose_tip"]) < 0.02
+    assert error(result.s1["nose_tip"]) < error(triangulated)
+

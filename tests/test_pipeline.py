@@ -42,6 +42,7 @@ def test_every_output_exists_and_loads(run):
     report = json.loads((out / "report.json").read_text())
     assert set(report["stages"]) == {"features", "calibration", "deformation", "texture"}
     assert report["calibration_rmse_px"] < 1.0
+    assert report["s1_on_surface"] == {}  # clicked labels stay as triangulated
     assert read_image(written["snapshot_textured"]).shape == (160, 480, 3)
 
 
@@ -176,3 +177,19 @@ def test_triangulation_angle_is_the_angle_between_the_first_and_last_rays():
     angles = triangulation_angles(points, R, t, sightings)
     assert angles[0] == pytest.approx(20.0)
     assert angles[1] == 0.0 and angles[2] == 0.0  # seen once; not reconstructed
+
+
+def test_a_view_without_any_labelled_point_is_left_out_and_said(run):
+    """A photo where no label was clicked or found cannot be placed: it is left out,
+    with a line naming it, and the other views reconstruct."""
+    from dataclasses import replace as with_fields
+    from o3dface.io import read_features
+    root, *_ = run
+    clicks = read_features(root / "ds" / "features.json")
+    dropped = max(clicks.views())
+    kept = with_fields(clicks, points={label: {v: xy for v, xy in per_view.items() if v != dropped}
+                                       for label, per_view in clicks.points.items()})
+    messages = []
+    result = reconstruct(root / "ds" / "images", kept, params=PARAMS, progress=messages.append)
+    assert sorted(result.cameras.views) == sorted(v for v in clicks.views() if v != dropped)
+    assert any(dropped in m and "left out" in m for m in messages)

@@ -1,8 +1,8 @@
 """Where a reconstruction's S1 comes from: a features.json given wins; without one the
 nine labels are detected; one that lacks labels is completed label by label with
 detections (`refine.complete_features`). Each case says what it did, the set is checked
-(`sanity.check_s1`, naming the file or the folder), and a view left with no labelled
-point (no face found there) is left out: nothing could place its camera."""
+(`sanity.check_s1`, naming the file or the folder); a view left with no labelled point
+(no face found there) is left out by the reconstruction."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -16,21 +16,17 @@ from .sanity import check_s1
 
 
 def s1_for_photos(photos: dict, path: Path | None, folder: Path,
-                  say: Callable[[str], None]) -> tuple[Features, dict]:
-    """(the checked S1 set, the photos it places) for `photos` {name: (h, w, 3) uint8}
-    from `folder`, with the features.json at `path` (None: there is none)."""
+                  say: Callable[[str], None]) -> Features:
+    """The checked S1 set for `photos` {name: (h, w, 3) uint8} from `folder`, with the
+    features.json at `path` (None: there is none)."""
     if path is None:
         say(f"[landmarks] no features.json in {folder}: finding the nine landmarks in the photographs")
         features = detect_and_say(photos, say)
     else:
         h, w = next(iter(photos.values())).shape[:2]
         features = _completed(read_features(path, image_size=(w, h), views=list(photos)), photos, path, say)
-    unseen = sorted(set(photos) - set(features.views()))
-    if unseen:
-        say(f"[landmarks] no labelled point in {', '.join(unseen)}: left out")
-        photos = {name: image for name, image in photos.items() if name not in unseen}
     check_s1(features, folder if path is None else path)
-    return features, photos
+    return features
 
 
 def detect_and_say(photos: dict, say: Callable[[str], None]) -> Features:
