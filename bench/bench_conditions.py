@@ -23,7 +23,8 @@ import open3d as o3d
 from o3dface.capture.conditions import conditions_from
 from o3dface.evaluate import face_region, normalisation
 from o3dface.io import Cameras, read_cameras, read_landmarks, read_mesh
-from o3dface.pipeline import reconstruct
+from o3dface.landmarks.supply import s1_for_photos
+from o3dface.pipeline import load_images, reconstruct
 from o3dface.raycasting import float_tensor, mesh_scene
 from o3dface.synth import SynthParams, load_subject, make_dataset
 from o3dface.transforms import fit_similarity
@@ -74,11 +75,14 @@ def measure(subject, params: SynthParams) -> dict:
 
 
 def measure_dataset(folder: Path) -> dict:
-    """Reconstruct a synthetic dataset (`o3dface synth`'s folder) and measure it against
-    its ground truth; a run that raises gives its error as the row's status."""
+    """Reconstruct a synthetic dataset (`o3dface synth`'s folder) as `o3dface reconstruct`
+    does (a label no view's clicks hold is detected: `landmarks.supply`) and measure it
+    against its ground truth; a run that raises gives its error as the row's status."""
     start = time.perf_counter()
     try:
-        result = reconstruct(folder / "images", folder / "features.json", progress=lambda m: None)
+        photos = load_images(folder / "images")
+        clicks = s1_for_photos(photos, folder / "features.json", folder, lambda m: None)
+        result = reconstruct(photos, clicks, progress=lambda m: None)
     except Exception as e:  # a failure is a result here
         return {"status": f"{type(e).__name__}: {e}"[:160], "rms": None, "focal_err_pct": None,
                 "s2": None, "seconds": time.perf_counter() - start}

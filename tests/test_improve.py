@@ -174,3 +174,20 @@ def test_the_cleanup_smooths_the_corners_of_the_facets_the_rounds_leave_skinny()
     assert q.max_radius_edge_ratio <= 2.0 and q.fraction_above_sqrt2 <= 0.05
     assert q.edge_manifold and q.vertex_manifold and q.oriented
     assert np.abs(np.linalg.norm(np.asarray(result.vertices), axis=1) - 1).max() < 0.03
+
+
+def test_a_needle_on_a_short_border_edge_collapses_along_the_border():
+    """A needle whose short edge runs along the border between two vertices on one line
+    (as border splits leave them) has both ends held; the one on its neighbours' line goes
+    onto the other, and the border keeps its shape."""
+    from o3dface.filters.improve import collapse_needles
+    from o3dface.filters.quality import radius_edge_ratios
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [1.05, 0, 0], [2, 0, 0], [0, 1, 0], [2, 1, 0]], float)
+    triangles = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 5], [2, 5, 4]])
+    assert radius_edge_ratios(vertices, triangles)[1] > 10
+    moved, kept, count = collapse_needles(vertices, triangles, 2.0)
+    assert count == 1 and len(kept) == 3
+    assert radius_edge_ratios(moved, kept).max() < 2.0
+    used = np.unique(kept)
+    assert len(used) == 5 and np.allclose(moved[used][:, 1][moved[used][:, 1] < 0.5], 0.0)
+    assert np.allclose(moved[used], vertices[used])  # nothing moved: the border kept its line

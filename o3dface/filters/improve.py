@@ -188,7 +188,9 @@ def collapse_needles(vertices, triangles, max_ratio: float, fixed: np.ndarray | 
     second shortest: a cap, whose obtuse corner sits near its longest edge, has two short
     ones) when the link condition holds, at most one end is `fixed` ((n,) bool) or on the
     border (the edge then collapses onto that end, so the border keeps its shape), and no
-    neighbouring facet folds. Returns (vertices, triangles, count)."""
+    neighbouring facet folds. A border edge between two border vertices collapses onto
+    one end when the other lies on the border's line (`_straight_border_vertex`), as the
+    midpoints of border splits do. Returns (vertices, triangles, count)."""
     ratio = radius_edge_ratios(vertices, triangles)
     fixed = np.zeros(len(vertices), bool) if fixed is None else fixed
     adjacency, border = _adjacency(triangles, len(vertices))
@@ -206,7 +208,12 @@ def collapse_needles(vertices, triangles, max_ratio: float, fixed: np.ndarray | 
             u, w = int(triangles[f, k]), int(triangles[f, (k + 1) % 3])
             if held[w]:
                 u, w = w, u
-            if touched[u] or touched[w] or held[w] or adjacency[u].multiply(adjacency[w]).nnz != 2:
+            along = border[u] and border[w] and _straight_border_vertex(vertices, triangles, alive, fixed, u, w)
+            if not along and held[w] and border[u] and border[w]:
+                u, w = w, u
+                along = _straight_border_vertex(vertices, triangles, alive, fixed, u, w)
+            common = 1 if along else 2  # a border edge has one facet, so one common neighbour
+            if touched[u] or touched[w] or (held[w] and not along) or adjacency[u].multiply(adjacency[w]).nnz != common:
                 continue
             merged = vertices[u].copy() if held[u] else 0.5 * (vertices[u] + vertices[w])
             if not _collapse_keeps_normals(vertices, triangles, alive, u, w, merged, ratio[f]):
@@ -298,6 +305,27 @@ def _facet_disjoint(candidates, score, f1, f2, n_facets) -> np.ndarray:
     once = np.zeros(2 * len(chosen), bool)
     once[first] = True
     return chosen[once[:len(chosen)] & once[len(chosen):]]
+
+
+def _straight_border_vertex(vertices, triangles, alive, fixed, u, w, tolerance: float = 0.01) -> bool:
+    """True if u-w is a border edge and w, not fixed, lies on the line from u to its other
+    border neighbour (within `tolerance` x that chord): a border split's midpoint, or any
+    vertex whose removal leaves the border's shape. Needles whose short edge runs along
+    the border between two such vertices otherwise stay, both ends being held."""
+    if fixed[w]:
+        return False
+    facets = triangles[alive & (triangles == w).any(axis=1)]
+    pairs = np.sort(np.concatenate([facets[:, [0, 1]], facets[:, [1, 2]], facets[:, [2, 0]]]), axis=1)
+    edges, counts = np.unique(pairs[(pairs == w).any(axis=1)], axis=0, return_counts=True)
+    ends = edges[counts == 1].ravel()
+    ends = ends[ends != w]
+    if len(ends) != 2 or u not in ends:
+        return False
+    b = int(ends[ends != u][0])
+    chord = vertices[b] - vertices[u]
+    length = np.linalg.norm(chord)
+    off = np.linalg.norm(np.cross(chord, vertices[w] - vertices[u])) / max(length, 1e-300)
+    return bool(length > 0 and off <= tolerance * length)
 
 
 def _collapse_keeps_normals(vertices, triangles, alive, u, w, merged, worst: float) -> bool:
