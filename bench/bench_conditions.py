@@ -22,6 +22,7 @@ import open3d as o3d
 
 from o3dface.capture.conditions import conditions_from
 from o3dface.evaluate import face_region, normalisation
+from o3dface.filters.quality import measure as mesh_quality
 from o3dface.io import Cameras, read_cameras, read_landmarks, read_mesh
 from o3dface.landmarks.supply import s1_for_photos
 from o3dface.pipeline import load_images, reconstruct
@@ -85,13 +86,14 @@ def measure_dataset(folder: Path) -> dict:
         result = reconstruct(photos, clicks, progress=lambda m: None)
     except Exception as e:  # a failure is a result here
         return {"status": f"{type(e).__name__}: {e}"[:160], "rms": None, "focal_err_pct": None,
-                "s2": None, "seconds": time.perf_counter() - start}
+                "s2": None, "seconds": time.perf_counter() - start, "max_radius_edge": None}
     seconds = time.perf_counter() - start
     truth = read_cameras(folder / "cameras.json")
     rms = camera_aligned_face_rms(result.mesh, result.cameras, truth, read_mesh(folder / "scan.ply"),
                                   read_landmarks(folder / "landmarks.json"))
     focal = float(100 * abs(result.cameras.K[0, 0] / truth.K[0, 0] - 1))
-    return {"status": "ok", "rms": rms, "focal_err_pct": focal, "s2": len(result.s2), "seconds": seconds}
+    return {"status": "ok", "rms": rms, "focal_err_pct": focal, "s2": len(result.s2), "seconds": seconds,
+            "max_radius_edge": mesh_quality(result.mesh).max_radius_edge_ratio}
 
 
 def camera_aligned_face_rms(model: o3d.geometry.TriangleMesh, estimated: Cameras, truth: Cameras,

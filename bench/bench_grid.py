@@ -139,7 +139,9 @@ def colmap_focal_error(folder: Path) -> float | None:
 
 def summarise(rows: list[dict]) -> list[dict]:
     """Per capture: runs, failures (first message), RMS and focal error median and max,
-    S2 median, seconds median, pycolmap's focal error median, and whether it meets its goal."""
+    S2 median, seconds median, pycolmap's focal error median and in how many of the runs
+    it has ours is the larger, the worst radius-edge ratio of the meshes (where measured),
+    and whether it meets its goal."""
     out = []
     for name, (_, _, (median_goal, max_goal)) in CAPTURES.items():
         mine = [r for r in rows if r["capture"] == name]
@@ -149,6 +151,8 @@ def summarise(rows: list[dict]) -> list[dict]:
         rms = np.array([r["rms"] for r in ok])
         focal = np.array([r["focal_err_pct"] for r in ok])
         colmap = [r["colmap_focal_err_pct"] for r in mine if r["colmap_focal_err_pct"] is not None]
+        beside = [r for r in ok if r["colmap_focal_err_pct"] is not None]
+        quality = [r["max_radius_edge"] for r in ok if r.get("max_radius_edge") is not None]
         stat = lambda values, f: float(f(values)) if len(values) else None
         meets = (len(ok) == len(mine) and float(np.median(rms)) <= median_goal and float(rms.max()) <= max_goal
                  and float(np.median(focal)) <= FOCAL_GOAL_PCT)
@@ -156,7 +160,9 @@ def summarise(rows: list[dict]) -> list[dict]:
         out.append({"capture": name, "runs": len(mine), "failed": len(failed),
                     "rms_median": stat(rms, np.median), "rms_max": stat(rms, np.max),
                     "focal_median_pct": stat(focal, np.median), "focal_max_pct": stat(focal, np.max),
-                    "colmap_focal_median_pct": stat(colmap, np.median), "s2_median": stat([r["s2"] for r in ok], np.median),
+                    "colmap_focal_median_pct": stat(colmap, np.median),
+                    "worse_than_colmap": f"{sum(r['focal_err_pct'] > r['colmap_focal_err_pct'] for r in beside)}/{len(beside)}",
+                    "max_radius_edge": stat(quality, np.max), "s2_median": stat([r["s2"] for r in ok], np.median),
                     "seconds_median": stat([r["seconds"] for r in ok], np.median),
                     "goal": f"median<={median_goal:g}, max<={max_goal:g}", "meets": meets,
                     "first_failure": f"{failed[0]['subject']}: {failed[0]['status']}" if failed else ""})

@@ -82,6 +82,26 @@ def test_completion_takes_missing_labels_whole_and_keeps_the_clicked_ones():
     assert completed.source == {**source, "labels": list(LABELS[7:])}
 
 
+def test_a_detection_out_of_order_with_the_clicks_is_left_out_not_the_set_refused(subjects):
+    """Seen from above a hidden chin is detected at the jaw's outline, which can lie above
+    the clicked mouth corners: that detection goes, the clicks and the other views stay."""
+    from o3dface.landmarks.supply import without_disordered
+    clicks = _projected(subjects["sample"], SynthParams(views=5, yaw_deg=40, size=(1024, 1024)))
+    chin = clicks.points["chin"]
+    bad = sorted(chin)[0]
+    mouth = clicks.points["mouth_right"][bad]
+    detected = {**chin, bad: mouth - [0.0, 40.0]}  # above the mouth corner
+    given = Features(clicks.size, {**{l: pv for l, pv in clicks.points.items() if l != "chin"}, "chin": detected},
+                     {"detector": "d", "version": "1", "labels": ["chin"]})
+    with pytest.raises(InputError, match="chin"):
+        check_s1(given)
+    kept, dropped = without_disordered(given, ["chin"])
+    check_s1(kept)
+    assert dropped == [("chin", bad)] and sorted(kept.points["chin"]) == sorted(v for v in chin if v != bad)
+    assert all(sorted(kept.points[l]) == sorted(pv) and all(np.array_equal(kept.points[l][v], xy) for v, xy in pv.items())
+               for l, pv in clicks.points.items() if l != "chin")
+
+
 # ---------------------------------------------------------------- the sanity check
 @pytest.mark.parametrize("name, yaw, pitch", [("sample", 40, 0), ("ict:1", 40, 0), ("ict:2", 40, 0), ("ict:3", 40, 0),
                                               ("sample", 60, 0), ("ict:1", 60, 0), ("ict:3", 60, 0),

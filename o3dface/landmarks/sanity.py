@@ -48,20 +48,16 @@ class SanityParams:
 def check_s1(features: Features, source="features", params: SanityParams = SanityParams()) -> None:
     """Raise InputError naming `source`, the view and the labels when a view's S1 points
     break left/right order, top-to-bottom order or proportions (see the module)."""
-    params.check()
+    broken = order_violations(features, params)
+    if broken:
+        first, second, relation = broken[0][1:]
+        listed = [view for view, *pair in broken if pair == [first, second, relation]]
+        views = ", ".join(listed[:3]) + (f" and {len(listed) - 3} more" if len(listed) > 3 else "")
+        raise InputError(source, f"{first} is not {relation} {second} in {views}: "
+                                 f"the labels {first} and {second} look swapped")
     views = features.views()
-    xy = np.full((len(views), len(LABELS), 2), np.nan)
-    for label, per_view in features.points.items():
-        for view, p in per_view.items():
-            xy[views.index(view), LABELS.index(label)] = p
-    down, across, height = _frames(xy)
-    along_down = np.einsum("vlc,vc->vl", xy, down)
-    along_across = np.einsum("vlc,vc->vl", xy, across)
-    slack = params.tolerance * height
-    for first, second in [*MIRROR_PAIRS, *zip(_RIGHT_TO_LEFT, _RIGHT_TO_LEFT[1:])]:
-        _order(along_across, slack, first, second, views, source, "on the subject's right of")
-    for first, second in _TOP_TO_BOTTOM:
-        _order(along_down, slack, first, second, views, source, "above")
+    xy = _positions(features, views)
+    _, _, height = _frames(xy)
     i, j = LABELS.index("right_eye_outer"), LABELS.index("left_eye_outer")
     ratio = np.linalg.norm(xy[:, j] - xy[:, i], axis=1) / height
     bad = np.nonzero((ratio < params.min_ratio) | (ratio > params.max_ratio))[0]
@@ -70,6 +66,35 @@ def check_s1(features: Features, source="features", params: SanityParams = Sanit
         raise InputError(source, f"{views[v]}: the outer eye corners are {ratio[v]:.2f} x the eye-to-mouth "
                                  f"distance apart (a face: {params.min_ratio:g}-{params.max_ratio:g}); "
                                  "right_eye_outer, left_eye_outer or the mouth corners are mislabelled")
+
+
+def order_violations(features: Features, params: SanityParams = SanityParams()) -> list[tuple[str, str, str, str]]:
+    """(view, first, second, relation) for each order a view's points break: `first` is
+    not `relation` ("on the subject's right of", "above") `second` by the tolerance."""
+    params.check()
+    views = features.views()
+    xy = _positions(features, views)
+    down, across, height = _frames(xy)
+    slack = params.tolerance * height
+    broken = []
+    for coordinate, pairs, relation in (
+            (np.einsum("vlc,vc->vl", xy, across), [*MIRROR_PAIRS, *zip(_RIGHT_TO_LEFT, _RIGHT_TO_LEFT[1:])],
+             "on the subject's right of"),
+            (np.einsum("vlc,vc->vl", xy, down), _TOP_TO_BOTTOM, "above")):
+        for first, second in pairs:
+            a, b = coordinate[:, LABELS.index(first)], coordinate[:, LABELS.index(second)]
+            with np.errstate(invalid="ignore"):  # views without both, or without a frame: NaN
+                broken += [(views[v], first, second, relation) for v in np.nonzero(a > b + slack)[0]]
+    return broken
+
+
+def _positions(features: Features, views: list[str]) -> np.ndarray:
+    """(views, labels, 2) pixels, NaN where a view lacks a label."""
+    xy = np.full((len(views), len(LABELS), 2), np.nan)
+    for label, per_view in features.points.items():
+        for view, p in per_view.items():
+            xy[views.index(view), LABELS.index(label)] = p
+    return xy
 
 
 def _frames(xy: np.ndarray):
@@ -83,15 +108,3 @@ def _frames(xy: np.ndarray):
     height = np.linalg.norm(vector, axis=1)
     down = vector / np.where(height > 0, height, np.nan)[:, None]
     return down, np.stack([down[:, 1], -down[:, 0]], axis=1), height
-
-
-def _order(coordinate, slack, first: str, second: str, views, source, relation: str) -> None:
-    """Raise unless `first` comes before `second` along the coordinate in every view
-    holding both (views without them, or without a frame, are skipped)."""
-    a, b = coordinate[:, LABELS.index(first)], coordinate[:, LABELS.index(second)]
-    with np.errstate(invalid="ignore"):
-        bad = np.nonzero(a > b + slack)[0]
-    if len(bad):
-        listed = ", ".join(views[v] for v in bad[:3]) + (f" and {len(bad) - 3} more" if len(bad) > 3 else "")
-        raise InputError(source, f"{first} is not {relation} {second} in {listed}: "
-                                 f"the labels {first} and {second} look swapped")

@@ -12,7 +12,7 @@ from ..errors import InputError
 from ..io import Features, read_features
 from ..labels import LABELS
 from .refine import complete_features, find_landmarks
-from .sanity import check_s1
+from .sanity import check_s1, order_violations
 
 
 def s1_for_photos(photos: dict, path: Path | None, folder: Path,
@@ -49,7 +49,35 @@ def _completed(clicks: Features, photos: dict, path: Path, say) -> Features:
         raise InputError(path, f"too few labels: {', '.join(missing)} missing, and the photographs could not "
                                f"supply them ({error})") from None
     completed, taken = complete_features(clicks, found)
+    completed, dropped = without_disordered(completed, taken)
+    taken = [label for label in taken if label in completed.points]
     if taken:
         say(f"[landmarks] {path} lacks {', '.join(taken)}: detected in the photographs; the other labels "
             "are the file's")
+    if dropped:
+        say(f"[landmarks] left out {len(dropped)} detections out of order with the clicks: "
+            + ", ".join(f"{label} in {view}" for label, view in dropped[:4]) + (" ..." if len(dropped) > 4 else ""))
     return completed
+
+
+def without_disordered(features: Features, detected: list[str]) -> tuple[Features, list]:
+    """`features` without the detected points that break a view's order with the others
+    (`sanity.order_violations`; seen from above, a hidden chin is detected at the jaw's
+    outline, which can lie above the clicked mouth corners): a detection is an estimate,
+    a click the user's word. A detected label left in fewer than two views goes. Returns
+    (features, [(label, view)] left out)."""
+    points = {label: dict(per_view) for label, per_view in features.points.items()}
+    dropped = []
+    while True:
+        broken = [(label, view) for view, first, second, _ in order_violations(Features(features.size, points))
+                  for label in (first, second) if label in detected and view in points[label]]
+        if not broken:
+            break
+        label, view = broken[0]
+        del points[label][view]
+        dropped.append((label, view))
+    points = {label: per_view for label, per_view in points.items() if label not in detected or len(per_view) >= 2}
+    source = features.source
+    if source is not None:
+        source = {**source, "labels": [label for label in source.get("labels", detected) if label in points]}
+    return Features(features.size, points, source), dropped
