@@ -64,8 +64,9 @@ def without_disordered(features: Features, detected: list[str]) -> tuple[Feature
     """`features` without the detected points that break a view's order with the others
     (`sanity.order_violations`; seen from above, a hidden chin is detected at the jaw's
     outline, which can lie above the clicked mouth corners): a detection is an estimate,
-    a click the user's word. A detected label left in fewer than two views goes. Returns
-    (features, [(label, view)] left out)."""
+    a click the user's word. A label keeps two views and half its detections: when more break
+    the order, the clicks disagree with the face and the set is left for the sanity check
+    to refuse. Returns (features, [(label, view)] left out)."""
     points = {label: dict(per_view) for label, per_view in features.points.items()}
     dropped = []
     while True:
@@ -74,9 +75,11 @@ def without_disordered(features: Features, detected: list[str]) -> tuple[Feature
         if not broken:
             break
         label, view = broken[0]
+        left = len(points[label]) - 1
+        if left < 2 or 2 * left < len(features.points[label]):
+            break
         del points[label][view]
         dropped.append((label, view))
-    points = {label: per_view for label, per_view in points.items() if label not in detected or len(per_view) >= 2}
     source = features.source
     if source is not None:
         source = {**source, "labels": [label for label in source.get("labels", detected) if label in points]}
