@@ -191,3 +191,17 @@ def test_a_needle_on_a_short_border_edge_collapses_along_the_border():
     used = np.unique(kept)
     assert len(used) == 5 and np.allclose(moved[used][:, 1][moved[used][:, 1] < 0.5], 0.0)
     assert np.allclose(moved[used], vertices[used])  # nothing moved: the border kept its line
+
+
+def test_a_photo_like_capture_s_head_keeps_the_quality_bound(tmp_path):
+    """End to end on a capture whose improvement once left a needle beside the border
+    (ict:1, photo preset, seed 1: radius-edge 4.15 when border splits came before the
+    collapses, whose midpoint then made the needle's collapse flat)."""
+    from o3dface.capture.conditions import conditions_from
+    from o3dface.pipeline import reconstruct
+    from o3dface.synth import SynthParams, load_subject, make_dataset
+    make_dataset(load_subject("ict:1"), tmp_path / "ds", SynthParams(
+        views=9, yaw_deg=40, noise_px=0.5, size=(1024, 1024), seed=1, capture=conditions_from("photo")))
+    result = reconstruct(tmp_path / "ds" / "images", tmp_path / "ds" / "features.json", progress=lambda m: None)
+    quality = measure(result.mesh)
+    assert quality.edge_manifold and quality.max_radius_edge_ratio <= 2.0

@@ -11,7 +11,7 @@ Border splits: a cap whose long edge is on the border cannot be flipped; its obt
 corner encroaches upon that edge, which is split at its midpoint (Ruppert's rule for
 encroached segments), so the border keeps its shape. Collapses: the shortest edge of
 what is left (needles, and the two needles of a split cap) collapses, onto its held end
-if it has one. The smoothing moves each interior vertex towards the centroid of its
+if it has one; a pass collapses before it splits and again after. The smoothing moves each interior vertex towards the centroid of its
 neighbours but keeps it on its one-ring: the target is mapped to its closest point on
 the vertex's own facets, i.e. expressed in barycentric coordinates of one of them, so the
 surface does not shrink; flips after each sweep keep the triangulation Delaunay.
@@ -109,14 +109,18 @@ def improve_mesh(mesh: o3d.geometry.TriangleMesh, *, params: ImproveParams = Imp
 
 
 def _flip_split_and_collapse(vertices, triangles, pinned, params):
-    """One pass of Delaunay flips, encroached border splits, then needle collapses:
-    (vertices, triangles, pinned grown by the split vertices, (3,) counts of flips, splits
-    and collapses)."""
+    """One pass of Delaunay flips, needle collapses, encroached border splits, then
+    collapses again: (vertices, triangles, pinned grown by the split vertices, (3,) counts
+    of flips, splits and collapses). A needle beside the border collapses before its
+    neighbour's border edge is split: the midpoint would lie on the line the collapse
+    needs, and the facet it makes would be flat (ict:1, photo preset, seed 1: radius-edge
+    4.15 left with the split first, 1.79 with the collapse first)."""
     triangles, flips = flip_to_delaunay(vertices, triangles, params.flip_max_dihedral_deg)
+    vertices, triangles, before = collapse_needles(vertices, triangles, params.max_radius_edge_ratio, pinned)
     vertices, triangles, splits = split_encroached_borders(vertices, triangles, params.max_radius_edge_ratio)
     pinned = np.r_[pinned, np.zeros(splits, bool)]
-    vertices, triangles, collapses = collapse_needles(vertices, triangles, params.max_radius_edge_ratio, pinned)
-    return vertices, triangles, pinned, np.array([flips, splits, collapses])
+    vertices, triangles, after = collapse_needles(vertices, triangles, params.max_radius_edge_ratio, pinned)
+    return vertices, triangles, pinned, np.array([flips, splits, before + after])
 
 
 def _smooth_skinny_corners(vertices, triangles, skinny, pinned, step: float) -> np.ndarray:
