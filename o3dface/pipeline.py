@@ -113,7 +113,7 @@ def reconstruct(images, features, generic: str | None = None, *,
         say(f"warning: {warning}")
     cameras = calibrated_cameras(calibration, tracks.views, _size(photos))
     s1, s2, sightings = _points(calibration, tracks, _size(photos), params)
-    s1, placed = _detected_on_surface(s1, s2, calibration, clicks)
+    s1, placed = _detected_on_surface(s1, s2, cameras, clicks)
     deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px, params.min_s2_angle_deg,
                                    params.labelled),
                    lambda: _deform(generic_head, s1, s2, params.deform), _describe_deformation)
@@ -231,14 +231,13 @@ def _points(calibration, tracks, size, params: ReconstructParams
     return s1, X[keep], Observations(seen.view[used], index[seen.track[used]], seen.xy[used])
 
 
-def _detected_on_surface(s1, s2, calibration, clicks: Features) -> tuple[dict, dict]:
+def _detected_on_surface(s1, s2, cameras: Cameras, clicks: Features) -> tuple[dict, dict]:
     """S1 with a detected nose tip moved onto the S2 points (`landmarks.surface`), and
     {label: distance moved} for what moved; clicked labels stay as triangulated."""
     source = clicks.source or {}
     if "detector" not in source or "nose_tip" not in source.get("labels", LABELS):
         return s1, {}
-    centres = -np.einsum("vji,vj->vi", calibration.R, calibration.t)
-    placed, moved = nose_tip_on_points(s1, s2, centres)
+    placed, moved = nose_tip_on_points(s1, s2, np.array([view.centre for view in cameras.views.values()]))
     return placed, ({} if moved is None else {"nose_tip": moved})
 
 

@@ -198,44 +198,37 @@ def static_tracks(positions: np.ndarray, s1_xy: list, still_px: float) -> np.nda
 def face_mask(shape: tuple, s1_xy: dict, margin: float, forehead: float = 0.0) -> np.ndarray:
     """(h, w) uint8 mask: the convex hull of a view's S1 points {label: (2,)} grown by
     `margin` x its size (empty with fewer than three points), and of the outer eye corners
-    raised by `forehead` x the mouth-to-eyes vector (`_forehead`). A hidden chin (a camera
-    above eye level hides it) is put where the face's proportions place it
-    (`_completed_chin`), so the region does not shrink up off the forehead without it."""
-    xy = np.array(list(_completed_chin(s1_xy).values()), float).reshape(-1, 2)
+    raised by `forehead` x the mouth-to-eyes vector (the upper forehead, which the grown
+    hull leaves out). A hidden chin (a camera above eye level hides it) is put
+    CHIN_BELOW_MOUTH x the eye-to-mouth distance below the mouth, so the region does not
+    shrink up off the forehead without it."""
     mask = np.zeros(shape, np.uint8)
+    points = dict(s1_xy)
+    raised = np.empty((0, 2))
+    centres = _eyes_and_mouth(s1_xy)
+    if centres is not None:
+        eye, lip = centres
+        points.setdefault("chin", lip + CHIN_BELOW_MOUTH * (lip - eye))
+        outer = [s1_xy[k] for k in ("right_eye_outer", "left_eye_outer") if k in s1_xy]
+        if forehead > 0 and outer:
+            raised = np.array(outer, float) + forehead * (eye - lip)
+    xy = np.array(list(points.values()), float).reshape(-1, 2)
     if len(xy) < 3:
         return mask
     centre = xy.mean(axis=0)
-    grown = np.vstack([centre + (xy - centre) * (1.0 + 2.0 * margin), _forehead(s1_xy, forehead)])
+    grown = np.vstack([centre + (xy - centre) * (1.0 + 2.0 * margin), raised])
     hull = cv2.convexHull(np.round(grown).astype(np.int32))
     return cv2.fillConvexPoly(mask, hull, 255)
-
-
-def _forehead(s1_xy: dict, height: float) -> np.ndarray:
-    """(k, 2): the outer eye corners of a view moved up the face by `height` x the vector
-    from the mouth corners' midpoint to the eye corners' (none without eyes or mouth)."""
-    eyes = [s1_xy[k] for k in ("right_eye_outer", "right_eye_inner", "left_eye_inner", "left_eye_outer") if k in s1_xy]
-    mouth = [s1_xy[k] for k in ("mouth_right", "mouth_left") if k in s1_xy]
-    outer = [s1_xy[k] for k in ("right_eye_outer", "left_eye_outer") if k in s1_xy]
-    if height <= 0 or not eyes or not mouth or not outer:
-        return np.empty((0, 2))
-    up = np.mean(eyes, axis=0) - np.mean(mouth, axis=0)
-    return np.array(outer, float) + height * up
 
 
 CHIN_BELOW_MOUTH = 0.65  # the chin below the mouth, over the eye-to-mouth distance (sample 0.71, ICT 0.59-0.65)
 
 
-def _completed_chin(s1_xy: dict) -> dict:
-    """The S1 points of a view, with "chin" added below the mouth corners' midpoint by
-    CHIN_BELOW_MOUTH x the eye-to-mouth distance when it is missing and an eye corner
-    and a mouth corner are present."""
+def _eyes_and_mouth(s1_xy: dict) -> tuple[np.ndarray, np.ndarray] | None:
+    """(2,) means of a view's eye corners and of its mouth corners; None without either."""
     eyes = [s1_xy[k] for k in ("right_eye_outer", "right_eye_inner", "left_eye_inner", "left_eye_outer") if k in s1_xy]
     mouth = [s1_xy[k] for k in ("mouth_right", "mouth_left") if k in s1_xy]
-    if "chin" in s1_xy or not eyes or not mouth:
-        return s1_xy
-    eye, lip = np.mean(eyes, axis=0), np.mean(mouth, axis=0)
-    return {**s1_xy, "chin": lip + CHIN_BELOW_MOUTH * (lip - eye)}
+    return (np.mean(eyes, axis=0), np.mean(mouth, axis=0)) if eyes and mouth else None
 
 
 def harris_corners(grey: np.ndarray, mask: np.ndarray, params, scale: float) -> np.ndarray:

@@ -193,11 +193,12 @@ def collapse_needles(vertices, triangles, max_ratio: float, fixed: np.ndarray | 
     ones) when the link condition holds, at most one end is `fixed` ((n,) bool) or on the
     border (the edge then collapses onto that end, so the border keeps its shape), and no
     neighbouring facet folds. A border edge between two border vertices collapses onto
-    one end when the other lies on the border's line (`_straight_border_vertex`), as the
+    one end when the other lies on the border's line (`_on_border_line`), as the
     midpoints of border splits do. Returns (vertices, triangles, count)."""
     ratio = radius_edge_ratios(vertices, triangles)
     fixed = np.zeros(len(vertices), bool) if fixed is None else fixed
-    adjacency, border = _adjacency(triangles, len(vertices))
+    adjacency, border_edges = _adjacency(triangles, len(vertices))
+    border = border_edges.getnnz(axis=1) > 0
     held = fixed | border
     vertices, triangles = vertices.copy(), triangles.copy()
     touched = np.zeros(len(vertices), bool)
@@ -210,14 +211,15 @@ def collapse_needles(vertices, triangles, max_ratio: float, fixed: np.ndarray | 
         lengths = np.linalg.norm(corners[[1, 2, 0]] - corners, axis=1)
         for k in np.argsort(lengths)[:2]:
             u, w = int(triangles[f, k]), int(triangles[f, (k + 1) % 3])
+            if touched[u] or touched[w]:  # untouched, their facets are the pass's first ones
+                continue
             if held[w]:
-                u, w = w, u
-            along = border[u] and border[w] and _straight_border_vertex(vertices, triangles, alive, fixed, u, w)
-            if not along and held[w] and border[u] and border[w]:
-                u, w = w, u
-                along = _straight_border_vertex(vertices, triangles, alive, fixed, u, w)
+                u, w = w, u  # w is the end that goes
+            if border[u] and border[w] and not _on_border_line(vertices, border_edges, fixed, w, u):
+                u, w = w, u  # along the border, the end on its line goes
+            along = bool(border[u] and border[w]) and _on_border_line(vertices, border_edges, fixed, w, u)
             common = 1 if along else 2  # a border edge has one facet, so one common neighbour
-            if touched[u] or touched[w] or (held[w] and not along) or adjacency[u].multiply(adjacency[w]).nnz != common:
+            if (held[w] and not along) or adjacency[u].multiply(adjacency[w]).nnz != common:
                 continue
             merged = vertices[u].copy() if held[u] else 0.5 * (vertices[u] + vertices[w])
             if not _collapse_keeps_normals(vertices, triangles, alive, u, w, merged, ratio[f]):
@@ -237,7 +239,8 @@ def smooth_on_one_rings(vertices, triangles, step: float, fixed: np.ndarray | No
     neighbours' centroid, mapped to the closest point on its own facets; moves that would
     flip a facet are undone."""
     n = len(vertices)
-    adjacency, border = _adjacency(triangles, n)
+    adjacency, border_edges = _adjacency(triangles, n)
+    border = border_edges.getnnz(axis=1) > 0
     if fixed is not None:
         border |= fixed
     degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1)
@@ -263,14 +266,15 @@ def smooth_on_one_rings(vertices, triangles, step: float, fixed: np.ndarray | No
     return moved
 
 
-def _adjacency(triangles, n) -> tuple[sp.csr_matrix, np.ndarray]:
-    """(n, n) vertex adjacency (1 per edge) and (n,) bool: on a border edge (one facet)."""
+def _adjacency(triangles, n) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+    """(n, n) vertex adjacency (1 per edge) and (n, n) border edges (1 per edge of one
+    facet; a vertex is on the border where its row has any)."""
     directed = sp.csr_matrix((np.ones(triangles.size), (triangles.ravel(), np.roll(triangles, -1, axis=1).ravel())),
                              shape=(n, n))
     use = (directed + directed.T).tocoo()  # facets on each edge, both ways round
-    border = np.zeros(n, bool)
-    border[use.row[use.data == 1]] = True
-    return sp.csr_matrix((np.ones(use.nnz), (use.row, use.col)), shape=(n, n)), border
+    one = use.data == 1
+    return (sp.csr_matrix((np.ones(use.nnz), (use.row, use.col)), shape=(n, n)),
+            sp.csr_matrix((np.ones(int(one.sum())), (use.row[one], use.col[one])), shape=(n, n)))
 
 
 def _rows_in(rows: np.ndarray, table: np.ndarray) -> np.ndarray:
@@ -311,25 +315,18 @@ def _facet_disjoint(candidates, score, f1, f2, n_facets) -> np.ndarray:
     return chosen[once[:len(chosen)] & once[len(chosen):]]
 
 
-def _straight_border_vertex(vertices, triangles, alive, fixed, u, w, tolerance: float = 0.01) -> bool:
-    """True if u-w is a border edge and w, not fixed, lies on the line from u to its other
-    border neighbour (within `tolerance` x that chord): a border split's midpoint, or any
-    vertex whose removal leaves the border's shape. Needles whose short edge runs along
-    the border between two such vertices otherwise stay, both ends being held."""
-    if fixed[w]:
+def _on_border_line(vertices, border_edges, fixed, w, u, tolerance: float = 0.01) -> bool:
+    """True if w, not fixed, has two border edges (`border_edges`, the (n, n) matrix of
+    `_adjacency`), one of them to u, and lies on the line from u to its other border
+    neighbour (within `tolerance` x that chord): a border split's midpoint, or any vertex
+    whose removal leaves the border's shape. Needles whose short edge runs along the
+    border between two such vertices otherwise stay, both ends being held."""
+    ends = border_edges[w].indices
+    if fixed[w] or len(ends) != 2 or u not in ends:
         return False
-    facets = triangles[alive & (triangles == w).any(axis=1)]
-    pairs = np.sort(np.concatenate([facets[:, [0, 1]], facets[:, [1, 2]], facets[:, [2, 0]]]), axis=1)
-    edges, counts = np.unique(pairs[(pairs == w).any(axis=1)], axis=0, return_counts=True)
-    ends = edges[counts == 1].ravel()
-    ends = ends[ends != w]
-    if len(ends) != 2 or u not in ends:
-        return False
-    b = int(ends[ends != u][0])
-    chord = vertices[b] - vertices[u]
+    chord = vertices[ends[ends != u][0]] - vertices[u]
     length = np.linalg.norm(chord)
-    off = np.linalg.norm(np.cross(chord, vertices[w] - vertices[u])) / max(length, 1e-300)
-    return bool(length > 0 and off <= tolerance * length)
+    return bool(length > 0 and np.linalg.norm(np.cross(chord, vertices[w] - vertices[u])) <= tolerance * length ** 2)
 
 
 def _collapse_keeps_normals(vertices, triangles, alive, u, w, merged, worst: float) -> bool:

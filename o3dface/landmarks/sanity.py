@@ -48,16 +48,16 @@ class SanityParams:
 def check_s1(features: Features, source="features", params: SanityParams = SanityParams()) -> None:
     """Raise InputError naming `source`, the view and the labels when a view's S1 points
     break left/right order, top-to-bottom order or proportions (see the module)."""
-    broken = order_violations(features, params)
+    params.check()
+    layout = _layout(features)
+    broken = _violations(layout, params)
     if broken:
         first, second, relation = broken[0][1:]
         listed = [view for view, *pair in broken if pair == [first, second, relation]]
         views = ", ".join(listed[:3]) + (f" and {len(listed) - 3} more" if len(listed) > 3 else "")
         raise InputError(source, f"{first} is not {relation} {second} in {views}: "
                                  f"the labels {first} and {second} look swapped")
-    views = features.views()
-    xy = _positions(features, views)
-    _, _, height = _frames(xy)
+    views, xy, _, _, height = layout
     i, j = LABELS.index("right_eye_outer"), LABELS.index("left_eye_outer")
     ratio = np.linalg.norm(xy[:, j] - xy[:, i], axis=1) / height
     bad = np.nonzero((ratio < params.min_ratio) | (ratio > params.max_ratio))[0]
@@ -72,9 +72,11 @@ def order_violations(features: Features, params: SanityParams = SanityParams()) 
     """(view, first, second, relation) for each order a view's points break: `first` is
     not `relation` ("on the subject's right of", "above") `second` by the tolerance."""
     params.check()
-    views = features.views()
-    xy = _positions(features, views)
-    down, across, height = _frames(xy)
+    return _violations(_layout(features), params)
+
+
+def _violations(layout, params: SanityParams) -> list[tuple[str, str, str, str]]:
+    views, xy, down, across, height = layout
     slack = params.tolerance * height
     broken = []
     for coordinate, pairs, relation in (
@@ -88,13 +90,16 @@ def order_violations(features: Features, params: SanityParams = SanityParams()) 
     return broken
 
 
-def _positions(features: Features, views: list[str]) -> np.ndarray:
-    """(views, labels, 2) pixels, NaN where a view lacks a label."""
+def _layout(features: Features):
+    """(views, (views, labels, 2) pixels with NaN where a view lacks a label, and the
+    views' frames: down, across, eye-to-mouth distance, `_frames`)."""
+    views = features.views()
+    row = {view: i for i, view in enumerate(views)}
     xy = np.full((len(views), len(LABELS), 2), np.nan)
     for label, per_view in features.points.items():
         for view, p in per_view.items():
-            xy[views.index(view), LABELS.index(label)] = p
-    return xy
+            xy[row[view], LABELS.index(label)] = p
+    return (views, xy, *_frames(xy))
 
 
 def _frames(xy: np.ndarray):

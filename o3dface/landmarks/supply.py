@@ -50,7 +50,6 @@ def _completed(clicks: Features, photos: dict, path: Path, say) -> Features:
                                f"supply them ({error})") from None
     completed, taken = complete_features(clicks, found)
     completed, dropped = without_disordered(completed, taken)
-    taken = [label for label in taken if label in completed.points]
     if taken:
         say(f"[landmarks] {path} lacks {', '.join(taken)}: detected in the photographs; the other labels "
             "are the file's")
@@ -71,7 +70,7 @@ def without_disordered(features: Features, detected: list[str]) -> tuple[Feature
     dropped = []
     while True:
         broken = [(label, view) for view, first, second, _ in order_violations(Features(features.size, points))
-                  for label in (first, second) if label in detected and view in points[label]]
+                  for label in (first, second) if label in detected]
         if not broken:
             break
         label, view = broken[0]
@@ -80,7 +79,4 @@ def without_disordered(features: Features, detected: list[str]) -> tuple[Feature
             break
         del points[label][view]
         dropped.append((label, view))
-    source = features.source
-    if source is not None:
-        source = {**source, "labels": [label for label in source.get("labels", detected) if label in points]}
-    return Features(features.size, points, source), dropped
+    return Features(features.size, points, features.source), dropped
