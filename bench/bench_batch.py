@@ -4,14 +4,18 @@ settings, no evaluation), reconstructed serially in this process (with its defau
 threads: OpenMP, BLAS and OpenCV as many as there are CPUs unless the environment says
 otherwise), then by `run_batch` on a LocalCluster of 2 workers with 1 thread each
 (OpenMP, BLAS and OpenCV held to 1), then by `run_batch` again over the finished batch
-(every subject skipped). Also: a LocalCluster's start-up and the scheduling cost of one
-task (500 empty ones). The datasets are kept in bench/out/batch/ for re-runs.
+(every subject skipped). Then the same comparison as a user runs it, whole processes with
+their start-up: `o3dface reconstruct` once a subject, one after the other, against one
+`o3dface batch --workers 2`. Also: a LocalCluster's start-up and the scheduling cost of
+one task (500 empty ones). The datasets are kept in bench/out/batch/ for re-runs.
 """
 from __future__ import annotations
 
 import os
 import resource
 import shutil
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -33,7 +37,7 @@ def run() -> list[dict]:
     manifest = _datasets(SEEDS)
     threads = (f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, OpenCV {cv2.getNumThreads()} "
                f"threads, {os.cpu_count()} CPUs")
-    for folder in ("serial", "batch"):
+    for folder in ("serial", "batch", "cli_serial", "cli_batch"):
         shutil.rmtree(HERE / folder, ignore_errors=True)
     loads = [os.getloadavg()[0]]
     serial = _serial(manifest, HERE / "serial")
@@ -41,6 +45,8 @@ def run() -> list[dict]:
     first = run_batch(manifest, HERE / "batch", BatchParams(workers=2, threads_per_worker=1), progress=lambda m: None)
     loads.append(os.getloadavg()[0])
     again = run_batch(manifest, HERE / "batch", BatchParams(workers=2, threads_per_worker=1), progress=lambda m: None)
+    cli_serial = _cli_serial(SEEDS, HERE / "cli_serial")
+    cli_batch = _cli(["batch", str(manifest), "--out", str(HERE / "cli_batch"), "--workers", "2"])
     failed = sum(r["status"] == "failed" for r in first.records)
     assert failed == serial["failed"] and all(r["status"] in ("skipped", "failed") for r in again.records)
     tasks = sum(r["seconds"] for r in first.records)
@@ -59,6 +65,13 @@ def run() -> list[dict]:
                  f"{(2 * first.seconds - tasks) / n:.2f} s (2 x wall - sum of tasks, / subjects)"),
         row("batch again (all finished)", again.seconds, vs_serial=serial["seconds"] / again.seconds,
             load_before=loads[2], note=f"{100 * again.seconds / first.seconds:.2f} % of the first batch"),
+        row("8 x `o3dface reconstruct` processes", cli_serial["seconds"], vs_serial=1.0,
+            cpu_per_subject_s=cli_serial["cpu"] / n, cores_used=cli_serial["cpu"] / cli_serial["seconds"],
+            note=f"one after the other, start-up included; {cli_serial['failed']} failed"),
+        row("`o3dface batch --workers 2` process", cli_batch["seconds"],
+            vs_serial=cli_serial["seconds"] / cli_batch["seconds"], cpu_per_subject_s=cli_batch["cpu"] / n,
+            cores_used=cli_batch["cpu"] / cli_batch["seconds"],
+            note=f"start-up, cluster and summary included; exit {cli_batch['returncode']}"),
         row("LocalCluster(2) start-up", start_up, note="cluster and client, no task"),
         row("one empty task", per_task, note="500 tasks on 2 workers, per task"),
     ]
@@ -90,6 +103,26 @@ def _serial(manifest: Path, out: Path) -> dict:
     used = resource.getrusage(resource.RUSAGE_SELF)
     return {"seconds": seconds, "cpu": used.ru_utime - cpu.ru_utime + used.ru_stime - cpu.ru_stime,
             "cv_threads": cv2.getNumThreads(), "failed": failed}
+
+
+def _cli(arguments: list[str]) -> dict:
+    """One `o3dface` process: its wall-clock and CPU seconds (its children included) and exit code."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    start = time.perf_counter()
+    done = subprocess.run([sys.executable, "-m", "o3dface", *arguments], cwd=HERE,
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    seconds = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
+    return {"seconds": seconds, "cpu": cpu, "returncode": done.returncode}
+
+
+def _cli_serial(seeds: list[int], out: Path) -> dict:
+    """`o3dface reconstruct` once a subject, one after the other, as a shell loop runs them."""
+    runs = [_cli(["reconstruct", f"data/ict{seed}/images", "--features", f"data/ict{seed}/features.json",
+                  "--out", str(out / f"ict{seed}")]) for seed in seeds]
+    return {"seconds": sum(r["seconds"] for r in runs), "cpu": sum(r["cpu"] for r in runs),
+            "failed": sum(r["returncode"] != 0 for r in runs)}
 
 
 def _overheads() -> tuple[float, float]:
