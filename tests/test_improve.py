@@ -193,15 +193,18 @@ def test_a_needle_on_a_short_border_edge_collapses_along_the_border():
     assert np.allclose(moved[used], vertices[used])  # nothing moved: the border kept its line
 
 
-def test_a_photo_like_capture_s_head_keeps_the_quality_bound(tmp_path):
-    """End to end on a capture whose improvement once left a needle beside the border
-    (ict:1, photo preset, seed 1: radius-edge 4.15 when border splits came before the
-    collapses, whose midpoint then made the needle's collapse flat)."""
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_photo_like_capture_s_head_keeps_the_quality_bound(tmp_path, seed):
+    """End to end on captures whose improvement once left a skinny facet by the border
+    (ict:1, photo preset). Seed 1: radius-edge 4.15 when border splits came before the
+    collapses, whose midpoint then made the needle's collapse flat. Seed 0: 2.62, a cap
+    whose obtuse corner is a border vertex 0.10 x its chord off the border's line and
+    whose long edge is folded 121 deg, kept until the cleanup let such a vertex go."""
     from o3dface.capture.conditions import conditions_from
     from o3dface.pipeline import reconstruct
     from o3dface.synth import SynthParams, load_subject, make_dataset
     make_dataset(load_subject("ict:1"), tmp_path / "ds", SynthParams(
-        views=9, yaw_deg=40, noise_px=0.5, size=(1024, 1024), seed=1, capture=conditions_from("photo")))
+        views=9, yaw_deg=40, noise_px=0.5, size=(1024, 1024), seed=seed, capture=conditions_from("photo")))
     result = reconstruct(tmp_path / "ds" / "images", tmp_path / "ds" / "features.json", progress=lambda m: None)
     quality = measure(result.mesh)
     assert quality.edge_manifold and quality.max_radius_edge_ratio <= 2.0

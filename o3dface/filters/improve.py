@@ -21,9 +21,12 @@ After the rounds, a last resort: while a facet is above the ratio (at most
 flips, splits and collapses repeat. The smoothing of the rounds can leave a needle
 behind, and a cap whose corner sits near a long edge (typically on the border, where the
 interior is denser) is pulled away from it over more sweeps than the rounds give; the
-other vertices stay where they are. This bounds the ratio on every capture measured, but
-it is no proof: a facet folded over its neighbours (its normal against theirs, left by an
-earlier stage) can survive, as no shape-keeping operation applies to it. Vertices named
+other vertices stay where they are. These sweeps also let a border vertex go along the
+border when it lies near the line through its border neighbours (`cleanup_border_line`,
+looser than in the rounds): a cap whose obtuse corner is such a vertex and whose long
+edge is folded over its other facet (ict:1, photo preset, seed 0: 121 deg) can neither
+be flipped nor split, and its removal moves the border by at most that fraction of a
+chord. This bounds the ratio on every capture measured, but it is no proof. Vertices named
 `fixed` (the labelled ones) neither move nor go away; the report's `vertex_map` follows
 every input vertex to its output index (the vertices the splits add have none).
 """
@@ -49,18 +52,23 @@ class ImproveParams:
     many sweeps after them while a facet is above the ratio (flips, splits, collapses and
     the smoothing of those facets' corners alone); flip_max_dihedral_deg: flips only
     where the quad is this close to flat; smoothing_step: fraction of the way to the
-    target per sweep."""
+    target per sweep; border_line / cleanup_border_line: how far off the line through its
+    two border neighbours (x their chord) a border vertex may lie and still be collapsed
+    along the border, in the rounds / in the cleanup sweeps (0.12: a bend
+    of about 27 deg, the border moving by at most 0.12 x the chord)."""
     max_radius_edge_ratio: float = 2.0
     rounds: int = 12
     cleanup_sweeps: int = 6
     flip_max_dihedral_deg: float = 25.0
     smoothing_step: float = 0.8
+    border_line: float = 0.01
+    cleanup_border_line: float = 0.12
 
     def __post_init__(self):
         if (self.max_radius_edge_ratio <= 0.5 or self.rounds < 1 or self.cleanup_sweeps < 1
-                or not 0 < self.smoothing_step <= 1):
-            raise InputError("ImproveParams", "ratio must exceed 0.5, rounds >= 1, "
-                             "cleanup_sweeps >= 1, smoothing_step in (0, 1]")
+                or not 0 < self.smoothing_step <= 1 or not 0 <= self.border_line <= self.cleanup_border_line < 0.5):
+            raise InputError("ImproveParams", "ratio must exceed 0.5, rounds >= 1, cleanup_sweeps >= 1, "
+                             "smoothing_step in (0, 1], 0 <= border_line <= cleanup_border_line < 0.5")
 
 
 @dataclass(frozen=True)
@@ -86,13 +94,15 @@ def improve_mesh(mesh: o3d.geometry.TriangleMesh, *, params: ImproveParams = Imp
     pinned[np.asarray(fixed, dtype=np.int64)] = True
     counts = np.zeros(3, np.int64)  # flips, splits, collapses
     for _ in range(params.rounds):
-        vertices, triangles, pinned, done = _flip_split_and_collapse(vertices, triangles, pinned, params)
+        vertices, triangles, pinned, done = _flip_split_and_collapse(vertices, triangles, pinned, params,
+                                                                     params.border_line)
         counts += done
         vertices = smooth_on_one_rings(vertices, triangles, params.smoothing_step, pinned)
     for sweep in range(params.cleanup_sweeps):  # the last smoothing may leave skinny facets
         if sweep:
             vertices = _smooth_skinny_corners(vertices, triangles, skinny, pinned, params.smoothing_step)
-        vertices, triangles, pinned, done = _flip_split_and_collapse(vertices, triangles, pinned, params)
+        vertices, triangles, pinned, done = _flip_split_and_collapse(vertices, triangles, pinned, params,
+                                                                     params.cleanup_border_line)
         counts += done
         skinny = radius_edge_ratios(vertices, triangles) > params.max_radius_edge_ratio
         if not skinny.any():
@@ -108,7 +118,7 @@ def improve_mesh(mesh: o3d.geometry.TriangleMesh, *, params: ImproveParams = Imp
                                    quality_before=measure(mesh), quality_after=measure(new_mesh))
 
 
-def _flip_split_and_collapse(vertices, triangles, pinned, params):
+def _flip_split_and_collapse(vertices, triangles, pinned, params, border_line: float):
     """One pass of Delaunay flips, needle collapses, encroached border splits, then
     collapses again: (vertices, triangles, pinned grown by the split vertices, (3,) counts
     of flips, splits and collapses). A needle beside the border collapses before its
@@ -116,10 +126,12 @@ def _flip_split_and_collapse(vertices, triangles, pinned, params):
     needs, and the facet it makes would be flat (ict:1, photo preset, seed 1: radius-edge
     4.15 left with the split first, 1.79 with the collapse first)."""
     triangles, flips = flip_to_delaunay(vertices, triangles, params.flip_max_dihedral_deg)
-    vertices, triangles, before = collapse_needles(vertices, triangles, params.max_radius_edge_ratio, pinned)
+    vertices, triangles, before = collapse_needles(vertices, triangles, params.max_radius_edge_ratio, pinned,
+                                                   border_line)
     vertices, triangles, splits = split_encroached_borders(vertices, triangles, params.max_radius_edge_ratio)
     pinned = np.r_[pinned, np.zeros(splits, bool)]
-    vertices, triangles, after = collapse_needles(vertices, triangles, params.max_radius_edge_ratio, pinned)
+    vertices, triangles, after = collapse_needles(vertices, triangles, params.max_radius_edge_ratio, pinned,
+                                                  border_line)
     return vertices, triangles, pinned, np.array([flips, splits, before + after])
 
 
@@ -187,14 +199,16 @@ def split_encroached_borders(vertices, triangles, max_ratio: float):
     return np.vstack([vertices, 0.5 * (vertices[a] + vertices[b])]), triangles, len(facet)
 
 
-def collapse_needles(vertices, triangles, max_ratio: float, fixed: np.ndarray | None = None):
+def collapse_needles(vertices, triangles, max_ratio: float, fixed: np.ndarray | None = None,
+                     border_line: float = 0.01):
     """Collapse a short edge of each facet above `max_ratio` (its shortest, else its
     second shortest: a cap, whose obtuse corner sits near its longest edge, has two short
     ones) when the link condition holds, at most one end is `fixed` ((n,) bool) or on the
     border (the edge then collapses onto that end, so the border keeps its shape), and no
     neighbouring facet folds. A border edge between two border vertices collapses onto
-    one end when the other lies on the border's line (`_on_border_line`), as the
-    midpoints of border splits do. Returns (vertices, triangles, count)."""
+    one end when the other lies on the border's line (`_on_border_line`, within
+    `border_line` x the chord), as the midpoints of border splits do. Returns (vertices,
+    triangles, count)."""
     ratio = radius_edge_ratios(vertices, triangles)
     fixed = np.zeros(len(vertices), bool) if fixed is None else fixed
     adjacency, border_edges = _adjacency(triangles, len(vertices))
@@ -215,9 +229,10 @@ def collapse_needles(vertices, triangles, max_ratio: float, fixed: np.ndarray | 
                 continue
             if held[w]:
                 u, w = w, u  # w is the end that goes
-            if border[u] and border[w] and not _on_border_line(vertices, border_edges, fixed, w, u):
+            on_line = lambda w, u: _on_border_line(vertices, border_edges, fixed, w, u, border_line)
+            if border[u] and border[w] and not on_line(w, u):
                 u, w = w, u  # along the border, the end on its line goes
-            along = bool(border[u] and border[w]) and _on_border_line(vertices, border_edges, fixed, w, u)
+            along = bool(border[u] and border[w]) and on_line(w, u)
             common = 1 if along else 2  # a border edge has one facet, so one common neighbour
             if (held[w] and not along) or adjacency[u].multiply(adjacency[w]).nnz != common:
                 continue
@@ -315,7 +330,7 @@ def _facet_disjoint(candidates, score, f1, f2, n_facets) -> np.ndarray:
     return chosen[once[:len(chosen)] & once[len(chosen):]]
 
 
-def _on_border_line(vertices, border_edges, fixed, w, u, tolerance: float = 0.01) -> bool:
+def _on_border_line(vertices, border_edges, fixed, w, u, tolerance: float) -> bool:
     """True if w, not fixed, has two border edges (`border_edges`, the (n, n) matrix of
     `_adjacency`), one of them to u, and lies on the line from u to its other border
     neighbour (within `tolerance` x that chord): a border split's midpoint, or any vertex
