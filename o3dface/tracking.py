@@ -365,9 +365,12 @@ def _step(image_a, image_b, xa, s1_a, s1_b, mask_b, params: TrackingParams, scal
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 20, 0.02)
     lk = dict(winSize=(_odd(params.window_px * scale),) * 2, maxLevel=params.levels, criteria=criteria,
               flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-    pa = xa.astype(np.float32).reshape(-1, 1, 2)
-    pb, found, _ = cv2.calcOpticalFlowPyrLK(image_a, image_b, pa, guess.astype(np.float32).reshape(-1, 1, 2), **lk)
-    xb = pb.reshape(-1, 2).astype(np.float64)
+    # both images cut to the points' box grown by what the pyramid's coarsest window reaches:
+    # building the pyramids costs as much as the whole image, the points' tracking far less
+    origin, crop_a, crop_b = _lk_crop(image_a, image_b, np.vstack([xa, guess]), lk["winSize"][0], params.levels)
+    pa = (xa - origin).astype(np.float32).reshape(-1, 1, 2)
+    pb, found, _ = cv2.calcOpticalFlowPyrLK(crop_a, crop_b, pa, (guess - origin).astype(np.float32).reshape(-1, 1, 2), **lk)
+    xb = pb.reshape(-1, 2).astype(np.float64) + origin
     h, w = mask_b.shape
     ok = (found.ravel() == 1) & (xb[:, 0] >= 0) & (xb[:, 0] <= w - 1) & (xb[:, 1] >= 0) & (xb[:, 1] <= h - 1)
     ok[ok] &= mask_b[np.rint(xb[ok, 1]).astype(int), np.rint(xb[ok, 0]).astype(int)] > 0
@@ -375,11 +378,24 @@ def _step(image_a, image_b, xa, s1_a, s1_b, mask_b, params: TrackingParams, scal
     ok[ok] &= np.einsum("ij,ij->i", ncc_patches(image_a, xa[ok], patch),
                         ncc_patches(image_b, xb[ok], patch)) >= params.min_ncc
     if ok.any():  # tracked back only where every test so far passed (each point is tracked on its own)
-        back, found_back, _ = cv2.calcOpticalFlowPyrLK(image_b, image_a, pb[ok], pa[ok].copy(), **lk)
-        ok[ok] &= (found_back.ravel() == 1) & (np.linalg.norm(back.reshape(-1, 2) - xa[ok], axis=1) <= params.max_back_px)
+        back, found_back, _ = cv2.calcOpticalFlowPyrLK(crop_b, crop_a, pb[ok], pa[ok].copy(), **lk)
+        ok[ok] &= (found_back.ravel() == 1) & (np.linalg.norm(back.reshape(-1, 2) + origin - xa[ok], axis=1)
+                                               <= params.max_back_px)
     ok[ok] &= _epipolar_inliers(xa[ok], xb[ok], s1_a, s1_b, params, scale)
     ok[ok] &= consistent_disparity(xa[ok], xb[ok], params, scale)
     return xb, ok
+
+
+def _lk_crop(image_a, image_b, points, window: int, levels: int):
+    """The part of both images the pyramidal tracking of `points` (k, 2) can read: their
+    bounding box grown by the coarsest level's window and the pyramid's border, in pixels of
+    the full image. Returns ((2,) origin, crop of a, crop of b)."""
+    h, w = image_a.shape[:2]
+    reach = (window // 2 + 4) * 2 ** levels + 32
+    x0, y0 = np.maximum(np.floor(np.nanmin(points, axis=0)).astype(int) - reach, 0)
+    x1, y1 = np.minimum(np.ceil(np.nanmax(points, axis=0)).astype(int) + reach + 1, (w, h))
+    box = (slice(y0, y1), slice(x0, x1))
+    return np.array([x0, y0], float), image_a[box], image_b[box]
 
 
 def _epipolar_inliers(xa, xb, s1_a, s1_b, params: TrackingParams, scale: float) -> np.ndarray:
@@ -406,6 +422,8 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
     grid = np.stack(np.meshgrid(np.arange(-half, half + 1.0), np.arange(-half, half + 1.0)), -1).reshape(-1, 2)
     weights = np.exp(-0.5 * (grid ** 2).sum(axis=1) / sigma ** 2)
     design = _GaussNewtonDesign(grid, weights)
+    seen = np.isfinite(positions[:, :, 0])
+    seeded_in = [np.flatnonzero((seeds == s) & seen[:, s]) for s in range(n_views)]
 
     def measure_in(u: int) -> None:
         # view u as (h, w, 3) float32: grey, d/dx, d/dy, so that one remap samples all
@@ -413,12 +431,12 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
         g = np.float32(images[u])
         stack = cv2.merge([g, cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8, cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8])
         for s in range(n_views):
-            both = np.flatnonzero((seeds == s) & np.isfinite(positions[:, s, 0]) & np.isfinite(positions[:, u, 0]))
+            both = seeded_in[s][seen[seeded_in[s], u]]
             if u == s or len(both) == 0:
                 continue
-            pool = np.flatnonzero(np.isfinite(positions[:, s, 0]) & np.isfinite(positions[:, u, 0]))
+            pool = np.flatnonzero(seen[:, s] & seen[:, u])
             A = _local_affine(positions[pool, s], positions[pool, u], positions[both, s], params.refine_neighbours)
-            template = _sample(np.float32(images[s]), positions[both, s][:, None] + grid[None])[..., 0]
+            template = _patches(images[s], positions[both, s], grid, half)
             xu, ncc = positions[both, u].copy(), np.empty(len(both))
             for chunk in np.array_split(np.arange(len(both)), -(-len(both) // REFINE_CHUNK)):
                 xu[chunk], ncc[chunk] = _fitted(stack, template[chunk], xu[chunk], A[chunk], grid, design,
@@ -468,6 +486,16 @@ def _warped(grid: np.ndarray, x: np.ndarray, A: np.ndarray) -> np.ndarray:
     out = (A.reshape(-1, 2).astype(np.float32) @ grid.T.astype(np.float32)).reshape(len(x), 2, -1)
     out += x.astype(np.float32)[:, :, None]
     return np.ascontiguousarray(out.transpose(0, 2, 1))
+
+
+def _patches(image: np.ndarray, centres: np.ndarray, grid: np.ndarray, half: int) -> np.ndarray:
+    """(n, k) float32 samples of a uint8 `image` (h, w) at the offsets `grid` (k, 2), all
+    within `half` pixels, about `centres` (n, 2): only the box they cover is converted to
+    float32 (a seed view's patches are sampled once for every other view)."""
+    h, w = image.shape[:2]
+    x0, y0 = np.clip(np.floor(centres.min(axis=0)).astype(int) - half - 2, 0, (w - 1, h - 1))
+    x1, y1 = np.clip(np.ceil(centres.max(axis=0)).astype(int) + half + 3, 1, (w, h))
+    return _sample(np.float32(image[y0:y1, x0:x1]), centres[:, None] - np.array([x0, y0], float) + grid[None])[..., 0]
 
 
 def _sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
