@@ -75,7 +75,7 @@ def test_sightings_a_few_pixels_off_are_dropped_by_the_outlier_rounds():
     xy = obs.xy.copy()
     xy[bad, 0] += rng.uniform(4.0, 5.0, len(bad))
     calib = calibrate(obs.with_xy(xy), scene.image_size)
-    plain = calibrate(obs.with_xy(xy), scene.image_size, params=CalibrationParams(outlier_rounds=0))
+    plain = calibrate(obs.with_xy(xy), scene.image_size, params=CalibrationParams(outlier_rounds=0, trim_fraction=1.0))
     assert calib.inliers[bad].mean() < 0.15 and plain.inliers[bad].mean() > 0.9
     assert calib.inliers.sum() >= 0.98 * (len(obs.view) - len(bad))
     assert calib.rmse < 1.1 * 0.3 * np.sqrt(2) < 1.5 * 0.3 * np.sqrt(2) < plain.rmse

@@ -92,3 +92,61 @@ def test_a_suspect_mask_of_the_wrong_length_is_an_input_error():
     scene = make_scene(SceneParams(n_points=100))
     with pytest.raises(InputError, match="suspect"):
         calibrate(scene.observations, scene.image_size, suspect=np.zeros(3, bool))
+
+
+def _nodding_scene(seed: int, nod_deg: float = 3.0):
+    """A turning head whose lowest 30 % of points also nod by a random pitch within
+    ±nod_deg about their centre in each view (a part that moves on its own, not named
+    suspect): (scene, sightings)."""
+    from scipy.spatial.transform import Rotation
+    scene = make_scene(SceneParams(n_points=1500), seed=seed)
+    obs, rng = scene.observations, np.random.default_rng(seed)
+    loose = scene.points[:, 1] < np.quantile(scene.points[:, 1], 0.3)
+    centre = scene.points[loose].mean(axis=0)
+    nod = Rotation.from_euler("x", np.radians(nod_deg) * rng.uniform(-1, 1, (len(scene.R), 1))).as_matrix()
+    X = scene.points[obs.track]
+    X = np.where(loose[obs.track, None], centre + np.einsum("kij,kj->ki", nod[obs.view], X - centre), X)
+    cam = np.einsum("kij,kj->ki", scene.R[obs.view], X) + scene.t[obs.view]
+    xy = cam[:, :2] / cam[:, 2:] * scene.K[0, 0] + scene.K[:2, 2] + rng.normal(0, 0.3, (len(X), 2))
+    return scene, Observations.from_arrays(obs.view, obs.track, xy)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_cameras_fitted_to_the_best_half_of_the_tracks_resist_a_part_that_moves(seed):
+    from o3dface.calib.calibrate import CalibrationParams
+    scene, sightings = _nodding_scene(seed)
+    every = calibrate(sightings, scene.image_size, params=CalibrationParams(trim_fraction=1.0))
+    trimmed = calibrate(sightings, scene.image_size)
+    error = lambda c: abs(c.K[0, 0] / scene.K[0, 0] - 1)
+    assert error(trimmed) < 0.5 * error(every) and error(trimmed) < 0.015  # 1.28 / 0.94 / 4.94 -> 0.30 / 0.19 / 0.95 %
+    assert every.report.n_trimmed == 0 and trimmed.report.n_trimmed == 750
+    assert np.isfinite(trimmed.points).all(axis=1).mean() > 0.95  # every track keeps its point
+    assert trimmed.rmse > np.median(trimmed.point_errors)  # the RMSE is over every sighting, not the best half
+
+
+def test_with_pure_noise_every_track_stays_in_the_fit():
+    scene = make_scene(SceneParams(n_points=1500, noise_px=0.3))
+    result = calibrate(scene.observations, scene.image_size)
+    assert result.report.n_trimmed == 0 and abs(result.K[0, 0] / scene.K[0, 0] - 1) < 0.005
+
+
+def test_a_photo_like_capture_is_calibrated_closer_with_the_best_half_of_its_tracks(tmp_path):
+    """A light fixed in the room, clutter, sensor noise and JPEG (9 views of the sample,
+    1024^2): the tracks that follow shading rather than skin pull the focal length (1.28 %
+    off with every track, 0.64 % with the best half)."""
+    from o3dface.calib.calibrate import CalibrationParams
+    from o3dface.capture.conditions import CaptureConditions
+    from o3dface.features import build_tracks
+    from o3dface.io import read_cameras, read_features
+    from o3dface.pipeline import calibrate_tracks, load_images
+    from o3dface.synth import SynthParams, load_subject, make_dataset
+    capture = CaptureConditions(lighting=True, background="clutter", sensor_noise=2.0, jpeg_quality=90)
+    make_dataset(load_subject("sample"), tmp_path, SynthParams(views=9, yaw_deg=40, noise_px=0.5,
+                                                               size=(1024, 1024), capture=capture))
+    photos = load_images(tmp_path / "images")
+    tracks = build_tracks(photos, read_features(tmp_path / "features.json", image_size=(1024, 1024), views=list(photos)))
+    truth = read_cameras(tmp_path / "cameras.json").K[0, 0]
+    error = lambda trim: abs(calibrate_tracks(tracks, (1024, 1024), CalibrationParams(trim_fraction=trim)).K[0, 0]
+                             / truth - 1)
+    every, trimmed = error(1.0), error(0.5)
+    assert trimmed < 0.01 and trimmed < 0.75 * every

@@ -67,7 +67,19 @@ class CalibrationParams:
     the focal length to 0.11 % (640x480).
     suspect_ratio: tracks named `suspect` (that may move with the face's expression) that
     the calibration first leaves out rejoin its last bundle adjustment when their median
-    reprojection error is within this factor of the others' (a rigid head)."""
+    reprojection error is within this factor of the others' (a rigid head).
+    trim_fraction: the cameras are last fitted to this fraction of the (not held out)
+    tracks that fit them best, the set renewed with each fit until fewer than 1 % of it
+    changes or `trim_rounds` fits (least trimmed squares over whole tracks, by C-steps;
+    1 keeps every track). Tracks that follow shading rather than skin, or a face that
+    moves, sit off one rigid point by a few tenths of a pixel, systematically with the
+    turn, and pull the focal length along its valley: on the sample under a light fixed in
+    the room with clutter, noise and JPEG, focal error 1.28 / 2.16 % at 9 / 33 views with
+    every track, 0.64 / 0.50 % with the best half; on its plain render 0.27 -> 0.07 %.
+    The trimmed fit is kept only where it pins the focal length down better than every
+    track did (a smaller Gauss-Newton deviation: the tracks it left out added scatter, not
+    information; with pure noise, half the tracks give a looser focal length and every
+    track stays), and not when the focal length is held."""
     projective: ProjectiveParams = ProjectiveParams()
     selfcalib: SelfCalibParams = SelfCalibParams()
     bundle: BundleParams = BundleParams()
@@ -88,6 +100,8 @@ class CalibrationParams:
     outlier_sigmas: float = 8.0
     min_outlier_px: float = 0.5
     suspect_ratio: float = 1.5
+    trim_fraction: float = 0.5
+    trim_rounds: int = 8
 
 
 @dataclass(frozen=True)
@@ -109,6 +123,7 @@ class CalibrationReport:
     max_rotation_deg: float
     focal_source: str = "self-calibration"
     n_held_out: int = 0
+    n_trimmed: int = 0
     timings: dict = field(default_factory=dict)
 
 
@@ -218,16 +233,49 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
         result = replace(result, points=result.points[trusted])
         on_trusted = trusted[every.track]
         points, all_inliers, errors = _all_points(result, every, trusted, on_trusted, all_inliers[on_trusted], threshold)
-        timings["bundle_all"] = time.perf_counter() - clock
+        timings["bundle_all"], clock = time.perf_counter() - clock, time.perf_counter()
+    kept = trusted
+    if params.trim_fraction < 1 and not held:
+        trimmed = _trimmed_adjustment(result, every, trusted, points, all_inliers, errors, reference, frame,
+                                      params.bundle, params, threshold)
+        if trimmed[0].intrinsic_std_px[0] < result.intrinsic_std_px[0]:  # the rest added scatter, not information
+            result, points, all_inliers, errors, kept = trimmed
+            _check_result(result, frame, params, metric.K[0, 0] * frame.scale, held)
+        timings["bundle_trimmed"] = time.perf_counter() - clock
     report = CalibrationReport(
         observations.n_views, observations.n_tracks, int(np.isfinite(points[:, 0]).sum()),
         len(every.view), int(all_inliers.sum()), projective.reference_pair, projective.rmse * frame.scale,
         metric.residual, metric.singular_values / metric.singular_values[0],
         metric.K[0, 0] * frame.scale, result.intrinsic_std_px, max_relative_rotation_deg(metric.R), source,
-        int((~trusted).sum()), timings)
+        int((~trusted).sum()), int((trusted & ~kept).sum()), timings)
     return Calibration(frame.matrix @ result.K, result.R, result.t, points,
                        track_rms_errors(every.track[all_inliers], errors[all_inliers] * frame.scale, len(points)),
                        all_inliers, result.rmse, report)
+
+
+def _trimmed_adjustment(result, every: Observations, candidates, points, inliers, errors, reference: int,
+                        frame: ImageFrame, bundle: BundleParams, params: CalibrationParams, threshold: float):
+    """Refit the cameras to the `trim_fraction` of the `candidates` ((n_tracks,) bool)
+    whose RMS error is least, and again with the best of the new fit's, until fewer than
+    1 % of the set changes: C-steps of least trimmed squares (Rousseeuw and Van Driessen
+    2006, "Computing LTS regression for large data sets", each lowers the trimmed cost).
+    Every track keeps its point, triangulated with the final cameras. Returns (result,
+    points, inliers, errors (normalised), the tracks of the last fit); the result's RMSE
+    is over every inlier sighting, not the fitted ones alone."""
+    kept = candidates
+    for _ in range(params.trim_rounds):
+        rms = track_rms_errors(every.track[inliers], errors[inliers], len(points))
+        best = candidates & (rms <= np.nanquantile(rms[candidates], params.trim_fraction))
+        if np.count_nonzero(best != kept) < 0.01 * np.count_nonzero(best):
+            break
+        kept = best
+        result = bundle_adjust(result.K, result.R, result.t, np.where(kept[:, None], points, np.nan),
+                               every.select(inliers), reference, frame.scale, bundle)
+        result = replace(result, points=result.points[kept])
+        on_kept = kept[every.track]
+        points, inliers, errors = _all_points(result, every, kept, on_kept, inliers[on_kept], threshold)
+    rmse = float(np.sqrt(np.mean(errors[inliers] ** 2))) * frame.scale
+    return replace(result, rmse=rmse), points, inliers, errors, kept
 
 
 def max_relative_rotation_deg(R: np.ndarray) -> float:
