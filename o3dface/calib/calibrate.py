@@ -76,10 +76,11 @@ class CalibrationParams:
     turn, and pull the focal length along its valley: on the sample under a light fixed in
     the room with clutter, noise and JPEG, focal error 1.28 / 2.16 % at 9 / 33 views with
     every track, 0.64 / 0.50 % with the best half; on its plain render 0.27 -> 0.07 %.
-    The trimmed fit is kept only where it pins the focal length down better than every
-    track did (a smaller Gauss-Newton deviation: the tracks it left out added scatter, not
-    information; with pure noise, half the tracks give a looser focal length and every
-    track stays), and not when the focal length is held."""
+    The trimmed fit is kept only where the tracks it left out show (`_contaminated`):
+    it pins the focal length down better than every track did (a smaller Gauss-Newton
+    deviation: they added scatter, not information), or its focal length lies more than
+    `trim_shift_sigmas` deviations of every track's from it (they pulled it); with pure
+    noise neither happens and every track stays. Not when the focal length is held."""
     projective: ProjectiveParams = ProjectiveParams()
     selfcalib: SelfCalibParams = SelfCalibParams()
     bundle: BundleParams = BundleParams()
@@ -102,6 +103,7 @@ class CalibrationParams:
     suspect_ratio: float = 1.5
     trim_fraction: float = 0.5
     trim_rounds: int = 8
+    trim_shift_sigmas: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -238,7 +240,7 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
     if params.trim_fraction < 1 and not held:
         trimmed = _trimmed_adjustment(result, every, trusted, points, all_inliers, errors, reference, frame,
                                       params.bundle, params, threshold)
-        if trimmed[0].intrinsic_std_px[0] < result.intrinsic_std_px[0]:  # the rest added scatter, not information
+        if _contaminated(result, trimmed[0], frame, params.trim_shift_sigmas):
             result, points, all_inliers, errors, kept = trimmed
             _check_result(result, frame, params, metric.K[0, 0] * frame.scale, held)
         timings["bundle_trimmed"] = time.perf_counter() - clock
@@ -276,6 +278,15 @@ def _trimmed_adjustment(result, every: Observations, candidates, points, inliers
         points, inliers, errors = _all_points(result, every, kept, on_kept, inliers[on_kept], threshold)
     rmse = float(np.sqrt(np.mean(errors[inliers] ** 2))) * frame.scale
     return replace(result, rmse=rmse), points, inliers, errors, kept
+
+
+def _contaminated(every, trimmed, frame: ImageFrame, shift_sigmas: float) -> bool:
+    """Whether the best tracks' fit `trimmed` shows that the others were not one rigid
+    head with `every` track's fit: a smaller focal deviation, or a focal length more than
+    `shift_sigmas` of every track's deviation away."""
+    std, trimmed_std = every.intrinsic_std_px[0], trimmed.intrinsic_std_px[0]
+    shift = abs(trimmed.K[0, 0] - every.K[0, 0]) * frame.scale
+    return bool(trimmed_std < std or shift > shift_sigmas * std)
 
 
 def max_relative_rotation_deg(R: np.ndarray) -> float:
