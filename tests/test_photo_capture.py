@@ -58,10 +58,16 @@ def _talking_scene(seed: int = 0, jaw_mm: float = 4.0):
     lower = scene.points[:, 1] < -0.03
     drop = np.random.default_rng(seed).uniform(0, jaw_mm / 1000, len(scene.R))
     X = scene.points[obs.track] - np.outer(np.where(lower[obs.track], drop[obs.view], 0.0), [0, 1, 0])
+    return scene, lower, _sightings(scene, X, np.random.default_rng(seed + 1))
+
+
+def _sightings(scene, X, rng):
+    """The scene's sightings of the points X (one per sighting, (k, 3)) as they moved,
+    with 0.3 px of noise from `rng`."""
+    obs = scene.observations
     cam = np.einsum("kij,kj->ki", scene.R[obs.view], X) + scene.t[obs.view]
     xy = cam[:, :2] / cam[:, 2:] * scene.K[0, 0] + scene.K[:2, 2]
-    rng = np.random.default_rng(seed + 1)
-    return scene, lower, Observations.from_arrays(obs.view, obs.track, xy + rng.normal(0, 0.3, xy.shape))
+    return Observations.from_arrays(obs.view, obs.track, xy + rng.normal(0, 0.3, xy.shape))
 
 
 def test_a_moving_jaw_kept_out_of_the_adjustment_leaves_the_focal_length_right():
@@ -106,9 +112,7 @@ def _nodding_scene(seed: int, nod_deg: float = 3.0):
     nod = Rotation.from_euler("x", np.radians(nod_deg) * rng.uniform(-1, 1, (len(scene.R), 1))).as_matrix()
     X = scene.points[obs.track]
     X = np.where(loose[obs.track, None], centre + np.einsum("kij,kj->ki", nod[obs.view], X - centre), X)
-    cam = np.einsum("kij,kj->ki", scene.R[obs.view], X) + scene.t[obs.view]
-    xy = cam[:, :2] / cam[:, 2:] * scene.K[0, 0] + scene.K[:2, 2] + rng.normal(0, 0.3, (len(X), 2))
-    return scene, Observations.from_arrays(obs.view, obs.track, xy)
+    return scene, _sightings(scene, X, rng)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

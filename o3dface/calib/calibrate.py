@@ -239,7 +239,7 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
     kept = trusted
     if params.trim_fraction < 1 and not held:
         trimmed = _trimmed_adjustment(result, every, trusted, points, all_inliers, errors, reference, frame,
-                                      params.bundle, params, threshold)
+                                      params, threshold)
         if _contaminated(result, trimmed[0], frame, params.trim_shift_sigmas):
             result, points, all_inliers, errors, kept = trimmed
             _check_result(result, frame, params, metric.K[0, 0] * frame.scale, held)
@@ -256,7 +256,7 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
 
 
 def _trimmed_adjustment(result, every: Observations, candidates, points, inliers, errors, reference: int,
-                        frame: ImageFrame, bundle: BundleParams, params: CalibrationParams, threshold: float):
+                        frame: ImageFrame, params: CalibrationParams, threshold: float):
     """Refit the cameras to the `trim_fraction` of the `candidates` ((n_tracks,) bool)
     whose RMS error is least, and again with the best of the new fit's, until fewer than
     1 % of the set changes: C-steps of least trimmed squares (Rousseeuw and Van Driessen
@@ -272,7 +272,7 @@ def _trimmed_adjustment(result, every: Observations, candidates, points, inliers
             break
         kept = best
         result = bundle_adjust(result.K, result.R, result.t, np.where(kept[:, None], points, np.nan),
-                               every.select(inliers), reference, frame.scale, bundle)
+                               every.select(inliers), reference, frame.scale, params.bundle)
         result = replace(result, points=result.points[kept])
         on_kept = kept[every.track]
         points, inliers, errors = _all_points(result, every, kept, on_kept, inliers[on_kept], threshold)
@@ -280,12 +280,12 @@ def _trimmed_adjustment(result, every: Observations, candidates, points, inliers
     return replace(result, rmse=rmse), points, inliers, errors, kept
 
 
-def _contaminated(every, trimmed, frame: ImageFrame, shift_sigmas: float) -> bool:
+def _contaminated(full, trimmed, frame: ImageFrame, shift_sigmas: float) -> bool:
     """Whether the best tracks' fit `trimmed` shows that the others were not one rigid
-    head with `every` track's fit: a smaller focal deviation, or a focal length more than
-    `shift_sigmas` of every track's deviation away."""
-    std, trimmed_std = every.intrinsic_std_px[0], trimmed.intrinsic_std_px[0]
-    shift = abs(trimmed.K[0, 0] - every.K[0, 0]) * frame.scale
+    head with them, against the `full` fit over every track: a smaller focal deviation, or
+    a focal length more than `shift_sigmas` of the full fit's deviation away."""
+    std, trimmed_std = full.intrinsic_std_px[0], trimmed.intrinsic_std_px[0]
+    shift = abs(trimmed.K[0, 0] - full.K[0, 0]) * frame.scale
     return bool(trimmed_std < std or shift > shift_sigmas * std)
 
 

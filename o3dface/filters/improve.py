@@ -200,7 +200,7 @@ def split_encroached_borders(vertices, triangles, max_ratio: float):
 
 
 def collapse_needles(vertices, triangles, max_ratio: float, fixed: np.ndarray | None = None,
-                     border_line: float = 0.01):
+                     border_line: float = ImproveParams.border_line):
     """Collapse a short edge of each facet above `max_ratio` (its shortest, else its
     second shortest: a cap, whose obtuse corner sits near its longest edge, has two short
     ones) when the link condition holds, at most one end is `fixed` ((n,) bool) or on the
@@ -218,6 +218,7 @@ def collapse_needles(vertices, triangles, max_ratio: float, fixed: np.ndarray | 
     touched = np.zeros(len(vertices), bool)
     alive = np.ones(len(triangles), bool)
     count = 0
+    on_line = lambda w, u: _on_border_line(vertices, border_edges, fixed, w, u, border_line)
     for f in np.argsort(-ratio)[: int(np.count_nonzero(ratio > max_ratio))]:
         if not alive[f]:
             continue
@@ -229,7 +230,6 @@ def collapse_needles(vertices, triangles, max_ratio: float, fixed: np.ndarray | 
                 continue
             if held[w]:
                 u, w = w, u  # w is the end that goes
-            on_line = lambda w, u: _on_border_line(vertices, border_edges, fixed, w, u, border_line)
             if border[u] and border[w] and not on_line(w, u):
                 u, w = w, u  # along the border, the end on its line goes
             along = bool(border[u] and border[w]) and on_line(w, u)
