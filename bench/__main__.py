@@ -16,8 +16,15 @@ HERE = Path(__file__).resolve().parent
 
 
 def main(argv: list[str]) -> int:
-    names = argv or sorted(p.stem[len("bench_"):] for p in HERE.glob("bench_*.py"))
-    for name in names:
+    known = sorted(p.stem[len("bench_"):] for p in HERE.glob("bench_*.py"))
+    if argv in (["-h"], ["--help"]):
+        print(f"{__doc__}\nbenchmarks: {', '.join(known)}")
+        return 0
+    unknown = [name for name in argv if name not in known]
+    if unknown:
+        print(f"unknown benchmark {', '.join(unknown)}; the benchmarks are: {', '.join(known)}", file=sys.stderr)
+        return 2
+    for name in argv or known:
         module = importlib.import_module(f"bench.bench_{name}")
         start = time.perf_counter()
         rows = module.run()

@@ -31,11 +31,11 @@ import time
 import numpy as np
 import open3d as o3d
 
-from o3dface.deform import deform
-from o3dface.evaluate import EvaluationParams, evaluate
-from o3dface.experiment import front_surface, sample_inputs
+from o3dface.capture.synth import load_subject
+from o3dface.evaluation.experiment import front_surface, sample_inputs
+from o3dface.evaluation.scan import EvaluationParams, evaluate
+from o3dface.filters.deform import deform
 from o3dface.head import GenericHead, load_generic
-from o3dface.synth import load_subject
 from o3dface.transforms import Similarity, fit_similarity
 
 TARGETS = os.environ.get("O3DFACE_BENCH_BASELINE_TARGETS", "sample,ict:0,ict:1,ict:2").split(",")

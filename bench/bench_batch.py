@@ -22,7 +22,7 @@ from pathlib import Path
 from o3dface.batch import BatchParams, SubjectParams, read_subjects, run_batch
 from o3dface.batch.state import fingerprint
 from o3dface.batch.task import run_subject
-from o3dface.synth import SynthParams, load_subject, make_dataset
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 
 TITLE = "Batch: 8 ICT subjects, 768x768, serial vs LocalCluster(2 workers x 1 thread)"
 # ict:3 and ict:5 are left out: their features stage fails at 768x768 (tracking.ncc_patches

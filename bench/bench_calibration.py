@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from o3dface.calib.colmap import ColmapParams, colmap_calibrate, compare
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.io import Cameras, read_cameras
-from o3dface.synth import SynthParams, load_subject, make_dataset
 
 TITLE = "Calibration vs pycolmap: sample subject, 9 views +-40 deg, 1024x1024, 0.5 px clicks"
 SEEDS = int(os.environ.get("O3DFACE_BENCH_SEEDS", "3"))
@@ -32,7 +32,7 @@ SEEDS = int(os.environ.get("O3DFACE_BENCH_SEEDS", "3"))
 def run() -> list[dict]:
     ours_available = _our_calibration_available()
     if not ours_available:
-        print("our calibration is not available (no o3dface/features.py or no `o3dface calibrate` "
+        print("our calibration is not available (no o3dface/features/points.py or no `o3dface calibrate` "
               "command): reporting pycolmap's figures alone")
     subject = load_subject("sample")
     rows = []
@@ -88,11 +88,11 @@ def _median_row(rows: list[dict]) -> dict:
 
 
 def _our_calibration_available() -> bool:
-    """Our front end (o3dface/features.py) and the `o3dface calibrate` command both exist."""
+    """Our front end (o3dface/features/points.py) and the `o3dface calibrate` command both exist."""
     import argparse
     import importlib.util
     from o3dface.cli import build_parser
-    if importlib.util.find_spec("o3dface.features") is None:
+    if importlib.util.find_spec("o3dface.features.points") is None:
         return False
     commands = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     return "calibrate" in commands.choices

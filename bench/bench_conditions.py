@@ -21,13 +21,13 @@ import numpy as np
 import open3d as o3d
 
 from o3dface.capture.conditions import conditions_from
-from o3dface.evaluate import face_region, normalisation
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
+from o3dface.evaluation.scan import face_region, normalisation
 from o3dface.filters.quality import measure as mesh_quality
 from o3dface.io import Cameras, read_cameras, read_landmarks, read_mesh
 from o3dface.landmarks.supply import s1_for_photos
 from o3dface.pipeline import load_images, reconstruct
 from o3dface.raycasting import float_tensor, mesh_scene
-from o3dface.synth import SynthParams, load_subject, make_dataset
 from o3dface.transforms import fit_similarity
 
 TITLE = "Reconstruction under each capture condition (camera-aligned face RMS, focal error)"

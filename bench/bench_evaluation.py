@@ -17,10 +17,10 @@ from __future__ import annotations
 import os
 import time
 
-from o3dface.evaluate import reference_distances, surface_distances
-from o3dface.experiment import run_trial
+from o3dface.capture.synth import load_subject
+from o3dface.evaluation.experiment import run_trial
+from o3dface.evaluation.scan import reference_distances, surface_distances
 from o3dface.head import load_generic
-from o3dface.synth import load_subject
 
 SUBDIVISIONS = int(os.environ.get("O3DFACE_BENCH_EVAL_SUBDIVISIONS", "3"))
 SAMPLES = [int(float(s)) for s in os.environ.get("O3DFACE_BENCH_EVAL_SAMPLES", "1e5,1e6").split(",")]

@@ -26,9 +26,9 @@ import time
 
 import numpy as np
 
-from o3dface.deform import DeformParams
-from o3dface.evaluate import uniform_surface_points
+from o3dface.evaluation.scan import uniform_surface_points
 from o3dface.filters.cavity import CavityParams, insert_points
+from o3dface.filters.deform import DeformParams
 from o3dface.filters.quality import edge_faces, make_mesh, mesh_arrays
 from o3dface.head import load_generic
 

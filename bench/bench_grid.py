@@ -30,7 +30,7 @@ import numpy as np
 
 from bench.bench_conditions import measure_dataset
 from o3dface.capture.conditions import conditions_from
-from o3dface.synth import SynthParams, load_subject, make_dataset
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 
 TITLE = "Reconstruction over a grid of captures, one factor at a time (camera-aligned face RMS, focal error)"
 HERE = Path(__file__).resolve().parent

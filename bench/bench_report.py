@@ -18,9 +18,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.pipeline import reconstruct
 from o3dface.report import reconstruction_page, subject_html
-from o3dface.synth import SynthParams, load_subject, make_dataset
 
 VIEWS = int(os.environ.get("O3DFACE_BENCH_REPORT_VIEWS", "9"))
 SIZE = tuple(int(v) for v in os.environ.get("O3DFACE_BENCH_REPORT_SIZE", "1024x1024").split("x"))

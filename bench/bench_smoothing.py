@@ -28,7 +28,7 @@ import numpy as np
 import open3d as o3d
 import pymeshlab
 
-from o3dface.evaluate import surface_distances
+from o3dface.evaluation.scan import surface_distances
 from o3dface.filters.improve import ImproveParams, improve_mesh, smooth_on_one_rings
 from o3dface.filters.quality import edge_faces, make_mesh, measure, mesh_arrays, triangle_normals
 from o3dface.head import load_generic

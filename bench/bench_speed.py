@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from o3dface.capture.conditions import CaptureConditions
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.io import read_cameras
-from o3dface.synth import SynthParams, load_subject, make_dataset
 
 TITLE = "Speed: whole processes on 2 cores, the sample at 9/17/33 views, 1024x1024, against pycolmap"
 RUNS = int(os.environ.get("O3DFACE_BENCH_RUNS", "3"))

@@ -10,10 +10,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from o3dface.evaluate import EvaluationParams, evaluate
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
+from o3dface.evaluation.scan import EvaluationParams, evaluate
 from o3dface.io import read_landmarks, read_mesh
 from o3dface.pipeline import reconstruct, write_outputs
-from o3dface.synth import SynthParams, load_subject, make_dataset
 
 TITLE = "Stage timings: sample subject, 9 views +-40 deg, 1024x1024, dense generic"
 SIZE = int(os.environ.get("O3DFACE_BENCH_STAGES_SIZE", "1024"))

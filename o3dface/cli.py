@@ -68,8 +68,8 @@ def add_demo(commands) -> None:
 
 
 def run_demo(args) -> int:
-    from .evaluate import table1
-    from .synth import SynthParams, load_subject, make_dataset
+    from .capture.synth import SynthParams, load_subject, make_dataset
+    from .evaluation.scan import table1
     dataset, recon, evaluation = args.out / "dataset", args.out / "reconstruction", args.out / "evaluation"
     say("[demo] rendering the sample subject's views")
     subject = load_subject("sample")
@@ -90,8 +90,8 @@ def run_demo(args) -> int:
 def _textured_comparison(recon: Path, result, subject, path: Path) -> Path:
     """The textured model beside the textured subject, in the subject's frame."""
     import open3d as o3d
-    from .evaluate import face_region
-    from .figures import comparison_sheet
+    from .evaluation.figures import comparison_sheet
+    from .evaluation.scan import face_region
     from .io import read_mesh
     model = read_mesh(recon / "head.obj")
     model.vertices = o3d.utility.Vector3dVector(result.alignment.apply(np.asarray(model.vertices)))
@@ -154,8 +154,8 @@ def _reconstruct(folder: Path, features: Path | None, generic: str, out: Path, r
     """Reconstruct from `folder`'s photos and `features` (None: the landmarks are detected;
     a file lacking labels is completed with detected ones; `landmarks.supply`)."""
     from .io import refuse_overwrite
-    from .landmarks.supply import s1_for_photos
     from .io import image_folder
+    from .landmarks.supply import s1_for_photos
     from .pipeline import ReconstructParams, load_images, reconstruct, write_outputs
     protect = (folder,) if features is None else (folder, features)
     refuse_overwrite(out, protect)
@@ -185,9 +185,9 @@ def add_calibrate(commands) -> None:
 
 
 def run_calibrate(args) -> int:
-    from .features import build_tracks
-    from .io import jsonable, read_features, refuse_overwrite, write_cameras, write_point_cloud
     from dataclasses import replace
+    from .features.points import build_tracks
+    from .io import jsonable, read_features, refuse_overwrite, write_cameras, write_point_cloud
     from .io import image_folder
     from .pipeline import ReconstructParams, calibrate_tracks, calibrated_cameras, calibration_warnings, load_images
     params = ReconstructParams()
@@ -247,7 +247,7 @@ def add_evaluate(commands) -> None:
 
 
 def run_evaluate(args) -> int:
-    from .evaluate import table1
+    from .evaluation.scan import table1
     result, pictures = _evaluate(args.model, args.model_landmarks or args.model.with_name("landmarks.json"),
                                  args.scan, args.landmarks, args.out)
     print(table1(result))
@@ -257,7 +257,7 @@ def run_evaluate(args) -> int:
 
 
 def _evaluate(model_path: Path, model_landmarks: Path, scan_path: Path, scan_landmarks: Path, out: Path):
-    from .evaluate import evaluate, write_evaluation
+    from .evaluation.scan import evaluate, write_evaluation
     from .io import read_landmarks, read_mesh
     model, scan = read_mesh(model_path), read_mesh(scan_path)
     model_lm, scan_lm = read_landmarks(model_landmarks), read_landmarks(scan_landmarks)
@@ -340,7 +340,7 @@ def _pair(text: str) -> tuple[float, float]:
 
 
 def run_synth(args) -> int:
-    from .synth import SynthParams, load_subject, make_dataset
+    from .capture.synth import SynthParams, load_subject, make_dataset
     params = SynthParams(views=args.views, yaw_deg=args.yaw, pitch_deg=args.pitch, noise_px=args.noise,
                          size=parse_size(args.size), seed=args.seed, capture=capture_conditions(args))
     params.check()
@@ -391,9 +391,9 @@ def add_landmarks(commands) -> None:
 
 def run_landmarks(args) -> int:
     from .io import refuse_overwrite, write_features
+    from .io import image_folder
     from .landmarks import check_s1
     from .landmarks.supply import detect_and_say
-    from .io import image_folder
     from .pipeline import load_images
     refuse_overwrite(args.out, (args.dir,))
     features = detect_and_say(load_images(image_folder(args.dir)), say)

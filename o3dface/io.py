@@ -515,7 +515,7 @@ def write_mesh(path: str | Path, mesh: o3d.geometry.TriangleMesh, protect=()) ->
     if path.suffix.lower() == ".obj":
         return _write_obj(path, mesh, protect)
     if path.suffix.lower() == ".glb":
-        from .gltf import glb_bytes
+        from .outputs.gltf import glb_bytes
         with atomic_path(path, protect) as tmp:
             tmp.write_bytes(glb_bytes(mesh))
         return path

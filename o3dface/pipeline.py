@@ -23,15 +23,15 @@ import open3d as o3d
 from .calib.calibrate import Calibration, CalibrationParams, calibrate
 from .calib.labelled import LabelledParams, triangulate_labelled
 from .calib.observations import Observations
-from .deform import DeformParams, deform
 from .errors import DegenerateInputError, InputError
-from .features import MatchParams, TrackParams, Tracks, build_tracks
+from .features.points import MatchParams, TrackParams, Tracks, build_tracks
+from .filters.deform import DeformParams, deform
 from .filters.quality import make_mesh
 from .head import load_generic
+from .io import Cameras, Features, View, read_features, read_images
 from .labels import BAND_BOUNDARIES, LABELS
 from .landmarks.sanity import check_s1
 from .landmarks.surface import nose_tip_on_points
-from .io import Cameras, Features, View, read_features, read_images
 from .texture import TextureParams, cylindrical_texture
 from .transforms import Similarity
 
@@ -346,7 +346,7 @@ def write_outputs(result: Result, out: Path, protect=(), snapshot_size: int = 48
     snapshots/ (front, three-quarter, profile, textured and plain, in the head frame),
     colmap/ (the calibration and the S1 and S2 tracks as a COLMAP text model), report.html
     (the browser report: 3D view, photo overlays, calibration, stages)."""
-    from .figures import view_row
+    from .evaluation.figures import view_row
     from .io import (Landmarks, jsonable, remove_stale_temporaries, write_cameras, write_image, write_json,
                      write_landmarks, write_mesh, write_point_cloud)
     out = Path(out)
@@ -369,7 +369,7 @@ def write_outputs(result: Result, out: Path, protect=(), snapshot_size: int = 48
                                                   view_row(mesh, centre, radius, snapshot_size), protect)
     written["report"] = write_json(out / "report.json", jsonable(result.report), protect)
     if result.sightings is not None:
-        from .colmap_text import COLMAP_FILES, write_colmap_text
+        from .outputs.colmap_text import COLMAP_FILES, write_colmap_text
         remove_stale_temporaries(out / "colmap", COLMAP_FILES)
         points = np.vstack([np.array(list(result.s1.values())).reshape(-1, 3), result.s2.reshape(-1, 3)])
         for name, path in write_colmap_text(out / "colmap", result.cameras, points, result.sightings,

@@ -31,9 +31,9 @@ import open3d as o3d
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from o3dface.render import RenderParams, orbit_pose, raycast
-from o3dface.synth import SynthParams, framing, ict_subject, read_obj_in_order
+from o3dface.capture.synth import SynthParams, framing, ict_subject, read_obj_in_order
 from o3dface.io import write_image
+from o3dface.render import RenderParams, orbit_pose, raycast
 
 REPO = Path(__file__).resolve().parents[1]
 OBJ_NAME = "ict_face_and_headneck_only_tri.obj"

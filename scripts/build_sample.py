@@ -27,12 +27,12 @@ import open3d as o3d
 import trimesh
 from scipy.ndimage import gaussian_filter1d
 
+from o3dface.capture.synth import range_scan_surface
 from o3dface.errors import InputError, MeshError, SchemaError
 from o3dface.io import (Landmarks, atomic_path, read_image, write_image, write_landmarks,
                         write_mesh, write_text)
 from o3dface.labels import LABELS, MIDLINE, MIRROR_PAIRS
 from o3dface.raycasting import first_hits, mesh_scene
-from o3dface.synth import range_scan_surface
 
 REPO = Path(__file__).resolve().parents[1]
 

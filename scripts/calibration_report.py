@@ -23,12 +23,12 @@ from pathlib import Path
 import numpy as np
 
 from o3dface.calib.calibrate import calibrate
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.cli import parse_size
 from o3dface.errors import InputError
-from o3dface.features import build_tracks
-from o3dface.pipeline import ReconstructParams
+from o3dface.features.points import build_tracks
 from o3dface.io import read_cameras, read_features, read_images
-from o3dface.synth import SynthParams, load_subject, make_dataset
+from o3dface.pipeline import ReconstructParams
 
 COLUMNS = ("seed", "focal_err_pct", "rot_err_deg", "s1_rmse_px", "s2_points", "time_s")
 

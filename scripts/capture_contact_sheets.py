@@ -12,9 +12,9 @@ import tempfile
 from pathlib import Path
 
 from o3dface.capture.conditions import PRESETS
-from o3dface.figures import tile_sheet
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
+from o3dface.evaluation.figures import tile_sheet
 from o3dface.io import read_image
-from o3dface.synth import SynthParams, load_subject, make_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 

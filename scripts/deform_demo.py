@@ -1,7 +1,7 @@
 """Deform the generic head onto points sampled from known surfaces and print Table 1.
 
-For each target (`sample`, `ict:SEED`, or a subject folder; see `o3dface.synth`), runs
-`o3dface.experiment.run_trial` for each `--s2` count and prints Table 1's depth errors
+For each target (`sample`, `ict:SEED`, or a subject folder; see `o3dface.capture.synth`), runs
+`o3dface.evaluation.experiment.run_trial` for each `--s2` count and prints Table 1's depth errors
 (eyes, mouth, cheeks) with the face-region RMS (normalised units, head height 2).
 
     .venv/bin/python scripts/deform_demo.py sample ict:0 ict:1 --s2 300 3000 --out /tmp/deformed
@@ -12,11 +12,11 @@ import argparse
 import sys
 from pathlib import Path
 
+from o3dface.capture.synth import load_subject
 from o3dface.errors import InputError
-from o3dface.experiment import Trial, front_surface, run_trial
+from o3dface.evaluation.experiment import Trial, front_surface, run_trial
 from o3dface.head import load_generic
 from o3dface.io import write_mesh
-from o3dface.synth import load_subject
 
 
 def table(trials: list[Trial]) -> str:

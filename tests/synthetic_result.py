@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 
 from o3dface.calib.observations import Observations
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.io import read_cameras, read_image
 from o3dface.pipeline import Result
 from o3dface.raycasting import first_hits, mesh_scene
-from o3dface.synth import SynthParams, load_subject, make_dataset
 from o3dface.transforms import Similarity
 
 PARAMS = SynthParams(views=5, yaw_deg=30.0, size=(320, 240))

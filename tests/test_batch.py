@@ -20,10 +20,10 @@ import numpy as np
 import pytest
 
 from o3dface.batch import BatchParams, SubjectParams, read_subjects, run_batch
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.cli import main
 from o3dface.errors import InputError
 from o3dface.io import read_cameras, read_image
-from o3dface.synth import SynthParams, load_subject, make_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = ["--generic", "coarse", "--texture-size", "256", "--snapshot-size", "96"]

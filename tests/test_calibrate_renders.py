@@ -13,11 +13,11 @@ import pytest
 
 from o3dface.calib.calibrate import calibrate
 from o3dface.calib.observations import Observations
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.errors import DegenerateInputError
-from o3dface.features import build_tracks
+from o3dface.features.points import build_tracks
 from o3dface.io import read_cameras, read_features, read_images
 from o3dface.pipeline import ReconstructParams
-from o3dface.synth import SynthParams, load_subject, make_dataset
 
 
 @pytest.fixture(scope="module")

@@ -8,10 +8,10 @@ import pytest
 from o3dface.capture.conditions import PRESETS, CaptureConditions, conditions_from
 from o3dface.capture.lighting import srgb_to_linear
 from o3dface.capture.sensor import noise_std
+from o3dface.capture.synth import SynthParams, _shaped, ict_subject, load_subject, make_dataset
 from o3dface.errors import InputError
 from o3dface.io import read_cameras, read_features, read_image, read_landmarks, read_mesh
 from o3dface.render import RenderParams, raycast
-from o3dface.synth import SynthParams, _shaped, ict_subject, load_subject, make_dataset
 
 SIZE = (256, 256)
 

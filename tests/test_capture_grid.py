@@ -7,9 +7,9 @@ import pytest
 
 from bench.bench_conditions import camera_aligned_face_rms
 from o3dface.capture.conditions import conditions_from
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.io import read_cameras, read_features, read_landmarks, read_mesh
 from o3dface.pipeline import ReconstructParams, reconstruct
-from o3dface.synth import SynthParams, load_subject, make_dataset
 from o3dface.texture import TextureParams
 from o3dface.transforms import fit_similarity
 

@@ -7,9 +7,9 @@ from scipy.spatial.transform import Rotation
 
 from o3dface.calib.colmap import ColmapParams, colmap_calibrate, colmap_from_matches, compare
 from o3dface.calib.observations import Observations
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.errors import DegenerateInputError, ImageError, InputError, OutputError
 from o3dface.io import Cameras, View, read_cameras, read_mesh, write_image
-from o3dface.synth import SynthParams, load_subject, make_dataset
 from o3dface.transforms import Similarity
 
 # At 512x512 the sample's skin gives SIFT too few keypoints (focal off by 14 %); at

@@ -9,9 +9,9 @@ import pycolmap
 import pytest
 
 from o3dface.calib.observations import Observations
-from o3dface.colmap_text import colmap_camera, write_colmap_text
 from o3dface.errors import InputError
 from o3dface.io import Cameras, View
+from o3dface.outputs.colmap_text import colmap_camera, write_colmap_text
 
 from synthetic_result import synthetic_result
 

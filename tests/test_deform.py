@@ -1,16 +1,16 @@
-"""The five deformation steps chained (o3dface/deform.py): frame independence, accuracy on
+"""The five deformation steps chained (o3dface/filters/deform.py): frame independence, accuracy on
 known targets (points sampled from them with noise), mesh quality and input checks."""
 import numpy as np
 import pytest
 
-from o3dface.deform import DeformParams, deform
+from o3dface.capture.synth import load_subject
 from o3dface.errors import InputError
+from o3dface.filters.deform import DeformParams, deform
 from o3dface.filters.quality import measure
 from o3dface.head import load_generic
-from o3dface.synth import load_subject
 from o3dface.transforms import Similarity
 
-from o3dface import experiment as demo
+from o3dface.evaluation import experiment as demo
 
 
 @pytest.fixture(scope="module")

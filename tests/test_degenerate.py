@@ -4,9 +4,9 @@ import pytest
 
 from o3dface.calib import calibrate
 from o3dface.calib.observations import Observations
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.cli import main
 from o3dface.errors import DegenerateInputError
-from o3dface.synth import SynthParams, load_subject, make_dataset
 
 
 @pytest.fixture(scope="module")

@@ -4,8 +4,8 @@ import open3d as o3d
 import pytest
 
 from o3dface.errors import InputError
-from o3dface.evaluate import (EvaluationParams, evaluate, reference_distances,
-                              surface_distances)
+from o3dface.evaluation.scan import (EvaluationParams, evaluate, reference_distances,
+                                     surface_distances)
 from o3dface.labels import LABELS
 from o3dface.transforms import Similarity
 
@@ -124,7 +124,7 @@ def test_too_few_shared_labels_is_an_input_error():
 
 
 def test_evaluation_is_written_with_its_pictures(tmp_path, result):
-    from o3dface.evaluate import table1, write_evaluation
+    from o3dface.evaluation.scan import table1, write_evaluation
     from o3dface.io import read_image
     scan_lm = landmarks(R_SCAN)
     model = sphere(R_MODEL)
@@ -143,9 +143,9 @@ def test_evaluation_is_written_with_its_pictures(tmp_path, result):
 def _face_mask_in_metres(inwards: bool):
     """The sample's scan cut to a face mask (chin to above the brows, in front of the
     ears; about 2,400 vertices), scaled to metres, with its landmarks and head height."""
+    from o3dface.capture.synth import SAMPLE_DIR
     from o3dface.filters.quality import make_mesh
     from o3dface.io import read_landmarks, read_mesh
-    from o3dface.synth import SAMPLE_DIR
     scan, lm = read_mesh(SAMPLE_DIR / "scan.ply"), read_landmarks(SAMPLE_DIR / "landmarks.json")
     V, T = np.asarray(scan.vertices), np.asarray(scan.triangles)
     p = lm.points

@@ -6,13 +6,13 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from o3dface.errors import InputError
-from o3dface.features import (ClickParams, TrackParams, Tracks, build_tracks, match_patch, match_points,
-                              refine_clicks)
-from o3dface.tracking import TrackingReport, fundamental_magsac, track_points
-from o3dface.io import Features, read_cameras, read_features, read_image, read_landmarks, read_mesh
 from o3dface.capture.conditions import CaptureConditions
-from o3dface.synth import SynthParams, load_subject, make_dataset
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
+from o3dface.errors import InputError
+from o3dface.features.points import (ClickParams, TrackParams, Tracks, build_tracks, match_patch, match_points,
+                                     refine_clicks)
+from o3dface.features.tracking import TrackingReport, fundamental_magsac, track_points
+from o3dface.io import Features, read_cameras, read_features, read_image, read_landmarks, read_mesh
 
 
 def _load(folder):
@@ -211,7 +211,7 @@ def test_a_point_set_with_no_fundamental_matrix_gives_none_not_an_opencv_error()
 def test_contrast_normalisation_removes_smooth_shading_and_keeps_texture():
     """Skin-like texture (3 % contrast) under a light that falls off across the face: after
     normalisation the lit and the unlit image agree, though the shading halves the signal."""
-    from o3dface.tracking import normalised_contrast
+    from o3dface.features.tracking import normalised_contrast
     rng = np.random.default_rng(0)
     texture = 150 * (1 + 0.03 * cv2.GaussianBlur(rng.standard_normal((256, 256)).astype(np.float32), (0, 0), 1.5) / 0.19)
     shading = np.linspace(1.0, 0.5, 256, dtype=np.float32)[None, :]

@@ -11,9 +11,9 @@ import numpy as np
 import open3d as o3d
 import pytest
 
+from o3dface.capture.synth import load_subject
 from o3dface.head import load_generic
 from o3dface.io import write_mesh
-from o3dface.synth import load_subject
 
 ROOT = Path(__file__).resolve().parents[1]
 MODULES = ROOT / ".cache" / "node_modules"

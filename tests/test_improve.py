@@ -201,8 +201,8 @@ def test_a_photo_like_capture_s_head_keeps_the_quality_bound(tmp_path, seed):
     whose obtuse corner is a border vertex 0.10 x its chord off the border's line and
     whose long edge is folded 121 deg, kept until the cleanup let such a vertex go."""
     from o3dface.capture.conditions import conditions_from
+    from o3dface.capture.synth import SynthParams, load_subject, make_dataset
     from o3dface.pipeline import reconstruct
-    from o3dface.synth import SynthParams, load_subject, make_dataset
     make_dataset(load_subject("ict:1"), tmp_path / "ds", SynthParams(
         views=9, yaw_deg=40, noise_px=0.5, size=(1024, 1024), seed=seed, capture=conditions_from("photo")))
     result = reconstruct(tmp_path / "ds" / "images", tmp_path / "ds" / "features.json", progress=lambda m: None)

@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from o3dface.capture.synth import SynthParams, dataset_cameras, load_subject, make_dataset, visible_clicks
 from o3dface.cli import main
 from o3dface.errors import InputError, SchemaError
 from o3dface.io import Features, read_cameras, read_features, read_image, read_landmarks, write_features
 from o3dface.labels import LABELS
 from o3dface.landmarks import check_s1, complete_features
 from o3dface.raycasting import mesh_scene
-from o3dface.synth import SynthParams, dataset_cameras, load_subject, make_dataset, visible_clicks
 
 
 def _projected(subject, params: SynthParams) -> Features:
@@ -33,7 +33,7 @@ def subjects():
     """The subjects; an ICT head's range-scanned surface (slow to compute) is only used
     here to frame the camera, and the whole head frames it as well."""
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr("o3dface.synth.range_scan_surface", lambda surface: surface)
+        patch.setattr("o3dface.capture.synth.range_scan_surface", lambda surface: surface)
         return {name: load_subject(name) for name in ("sample", "ict:1", "ict:2", "ict:3")}
 
 

@@ -9,9 +9,9 @@ from o3dface.calib.calibrate import calibrate
 from o3dface.calib.observations import Observations
 from o3dface.calib.simulate import SceneParams, make_scene
 from o3dface.errors import InputError
-from o3dface.features import Tracks
+from o3dface.features.points import Tracks
+from o3dface.features.tracking import static_tracks
 from o3dface.pipeline import calibration_warnings
-from o3dface.tracking import static_tracks
 
 EYES_AND_MOUTH = {"right_eye_inner": (-20.0, 0.0), "left_eye_inner": (20.0, 0.0),
                   "mouth_right": (-30.0, 100.0), "mouth_left": (30.0, 100.0)}
@@ -140,10 +140,10 @@ def test_a_photo_like_capture_is_calibrated_closer_with_the_best_half_of_its_tra
     off with every track, 0.64 % with the best half)."""
     from o3dface.calib.calibrate import CalibrationParams
     from o3dface.capture.conditions import CaptureConditions
-    from o3dface.features import build_tracks
+    from o3dface.capture.synth import SynthParams, load_subject, make_dataset
+    from o3dface.features.points import build_tracks
     from o3dface.io import read_cameras, read_features
     from o3dface.pipeline import calibrate_tracks, load_images
-    from o3dface.synth import SynthParams, load_subject, make_dataset
     capture = CaptureConditions(lighting=True, background="clutter", sensor_noise=2.0, jpeg_quality=90)
     make_dataset(load_subject("sample"), tmp_path, SynthParams(views=9, yaw_deg=40, noise_px=0.5,
                                                                size=(1024, 1024), capture=capture))

@@ -6,10 +6,10 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from o3dface.evaluate import EvaluationParams, evaluate
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
+from o3dface.evaluation.scan import EvaluationParams, evaluate
 from o3dface.io import read_cameras, read_image, read_landmarks, read_mesh
 from o3dface.pipeline import ReconstructParams, reconstruct, write_outputs
-from o3dface.synth import SynthParams, load_subject, make_dataset
 from o3dface.texture import TextureParams
 from o3dface.transforms import fit_similarity
 
@@ -166,9 +166,9 @@ def test_a_run_killed_while_writing_leaves_no_half_written_output(run):
 
 
 def test_triangulation_angle_is_the_angle_between_the_first_and_last_rays():
-    from scipy.spatial.transform import Rotation
     from o3dface.calib.observations import Observations
     from o3dface.pipeline import triangulation_angles
+    from scipy.spatial.transform import Rotation
     R = Rotation.from_euler("y", [[-10.0], [0.0], [10.0]], degrees=True).as_matrix()
     t = np.tile([0.0, 0.0, 2.0], (3, 1))  # each camera 2 units from the origin, looking at it
     points = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [np.nan, 0.0, 0.0]])

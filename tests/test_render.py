@@ -5,9 +5,9 @@ import open3d as o3d
 import pytest
 from scipy.spatial import ConvexHull, Delaunay
 
+from o3dface.io import read_image
 from o3dface.render import (RenderParams, SnapshotParams, intrinsics, orbit_pose, raycast,
                             render_offscreen, snapshots)
-from o3dface.io import read_image
 
 SIZE = (160, 120)
 
@@ -93,7 +93,7 @@ def test_raycast_colour_is_the_texture_under_the_pixel():
 
 
 def test_offscreen_renderer_agrees_with_raycast_on_silhouette_depth_and_colour():
-    from o3dface.synth import ict_subject
+    from o3dface.capture.synth import ict_subject
     mesh = ict_subject(0).mesh
     size = (96, 96)
     K = intrinsics(size)

@@ -15,18 +15,18 @@ import open3d as o3d
 import pytest
 from scipy.spatial.transform import Rotation
 
-from o3dface.evaluate import EvaluationParams, evaluate
-from o3dface.head import load_generic
+from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.cli import main
+from o3dface.errors import OutputError
+from o3dface.evaluation.scan import EvaluationParams, evaluate
+from o3dface.head import load_generic
 from o3dface.io import Landmarks, View, read_image, write_image, write_landmarks, write_mesh
 from o3dface.pipeline import write_outputs
 from o3dface.raycasting import mesh_scene
 from o3dface.report import BatchRow, batch_html, evaluation_page, subject_html
-from o3dface.report.overlay import overlay, silhouette_contours
-from o3dface.errors import OutputError
 from o3dface.report.inline import link_module
+from o3dface.report.overlay import overlay, silhouette_contours
 from o3dface.report.scene import BACKGROUND, frustum_lines
-from o3dface.synth import SynthParams, load_subject, make_dataset
 from o3dface.transforms import Similarity
 
 from synthetic_result import synthetic_result

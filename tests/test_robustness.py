@@ -5,8 +5,8 @@ from pathlib import Path
 
 import pytest
 
+from o3dface.capture.synth import SynthParams, ict_subject, make_dataset
 from o3dface.cli import main
-from o3dface.synth import SynthParams, ict_subject, make_dataset
 
 BAD = Path(__file__).parent / "data" / "bad"
 

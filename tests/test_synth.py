@@ -7,11 +7,11 @@ import numpy as np
 import open3d as o3d
 import pytest
 
+from o3dface.capture.synth import (SAMPLE_DIR, SynthParams, ict_subject, load_subject, make_dataset,
+                                   range_scan_surface, visible_clicks)
 from o3dface.errors import InputError, OutputError
 from o3dface.io import read_cameras, read_features, read_image, read_landmarks, read_mesh
 from o3dface.render import RenderParams, raycast
-from o3dface.synth import (SAMPLE_DIR, SynthParams, ict_subject, load_subject, make_dataset,
-                           range_scan_surface, visible_clicks)
 
 PROFILE = SynthParams(views=3, yaw_deg=90.0, size=(256, 256))
 

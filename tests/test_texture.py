@@ -105,9 +105,9 @@ def test_no_texel_takes_the_photos_background_colour():
     (a model that reaches past the photographed head, as a reconstruction may, at the
     top of the head and the ears) with the ground-truth cameras: no texel is magenta
     (blue above green: never so in skin), nor any vertex colour."""
+    from o3dface.capture.synth import SynthParams, dataset_cameras, load_subject
     from o3dface.filters.quality import make_mesh
     from o3dface.render import RenderParams, raycast
-    from o3dface.synth import SynthParams, dataset_cameras, load_subject
     from o3dface.texture import head_mask
     subject = load_subject("sample")
     cameras = dataset_cameras(subject.landmarks, subject.scan, SynthParams(views=5, yaw_deg=40, size=(384, 384)))

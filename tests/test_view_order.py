@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
+from o3dface.capture.synth import SAMPLE_DIR
+from o3dface.features.view_order import turning_order, view_dissimilarity
 from o3dface.io import Cameras, Features, View, read_landmarks
 from o3dface.render import intrinsics, orbit_pose
-from o3dface.synth import SAMPLE_DIR
-from o3dface.view_order import turning_order, view_dissimilarity
 
 
 def _turn_clicks(yaws, names, noise_px=0.5, seed=0) -> Features:

@@ -83,8 +83,8 @@ def _reconstruct(subject: Subject, folder: Path, progress: "_Progress") -> dict:
 
 
 def _evaluate(subject: Subject, result, out: Path, protect):
-    """Table 1 and the face RMS against the subject's scan (o3dface.evaluate, ICP-refined)."""
-    from ..evaluate import evaluate, write_evaluation
+    """Table 1 and the face RMS against the subject's scan (o3dface.evaluation.scan, ICP-refined)."""
+    from ..evaluation.scan import evaluate, write_evaluation
     from ..io import read_landmarks, read_mesh
     scan, truth = read_mesh(subject.scan), read_landmarks(subject.landmarks)
     evaluation = evaluate(result.mesh, result.landmarks, scan, truth.points, truth.head_height)

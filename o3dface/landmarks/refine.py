@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..errors import DegenerateInputError, InputError
-from ..features import ClickParams, refine_clicks_report
+from ..features.points import ClickParams, refine_clicks_report
 from ..io import Features
 from ..labels import LABELS
 from .detect import DETECTOR, detect_faces, detector_version

@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from ..gltf import gltf_arrays
 from ..io import Cameras
+from ..outputs.gltf import gltf_arrays
 from ..transforms import Similarity
 from .overlay import jpeg
 

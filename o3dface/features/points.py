@@ -21,8 +21,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from .errors import InputError
-from .io import Features
+from ..errors import InputError
+from ..io import Features
 from .tracking import (TrackingParams, TrackingReport, affine_prediction, clicks_by_view, consistent_disparity,
                        epipolar_distance, equalised, face_mask, fundamental_magsac, harris_corners,
                        ncc_patches, shared_clicks, track_points)
@@ -151,7 +151,7 @@ class Tracks:
 
     def observations(self):
         """The calibration's input (`o3dface.calib.observations.Observations`), S1 tracks first."""
-        from .calib.observations import Observations
+        from ..calib.observations import Observations
         order = np.argsort([label is None for label in self.labels], kind="stable")
         new_index = np.empty(len(order), np.int64)
         new_index[order] = np.arange(len(order))

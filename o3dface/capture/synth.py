@@ -20,18 +20,18 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from .capture.background import cluttered_room
-from .capture.conditions import PLAIN, CaptureConditions
-from .capture.person import expression_weights, head_motion
-from .capture.sensor import draw_settings, photograph
-from .errors import InputError, OutputError
-from .io import (Cameras, Features, Landmarks, View, check_output_folder, jsonable, read_landmarks, read_mesh,
-                 write_cameras, write_features, write_image, write_json, write_landmarks, write_mesh)
-from .labels import LABELS
-from .raycasting import first_hits, mesh_scene
-from .render import RenderParams, intrinsics, orbit_pose, raycast
+from ..errors import InputError, OutputError
+from ..head import ASSETS
+from ..io import (Cameras, Features, Landmarks, View, check_output_folder, jsonable, read_landmarks, read_mesh,
+                  write_cameras, write_features, write_image, write_json, write_landmarks, write_mesh)
+from ..labels import LABELS
+from ..raycasting import first_hits, mesh_scene
+from ..render import RenderParams, intrinsics, orbit_pose, raycast
+from .background import cluttered_room
+from .conditions import PLAIN, CaptureConditions
+from .person import expression_weights, head_motion
+from .sensor import draw_settings, photograph
 
-ASSETS = Path(__file__).resolve().parents[1] / "assets"
 SAMPLE_DIR = ASSETS / "sample" / "lee_perry_smith"
 OUTPUT_NAMES = frozenset({"images", "cameras.json", "features.json", "landmarks.json", "scan.ply", "synth.json"})
 

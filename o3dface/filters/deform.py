@@ -21,15 +21,15 @@ from typing import Mapping
 import numpy as np
 import open3d as o3d
 
-from .errors import InputError
-from .filters.cavity import CavityParams, CavityReport, insert_points
-from .filters.improve import ImproveParams, ImproveReport, improve_mesh
-from .filters.quality import make_mesh, mesh_arrays
-from .filters.scale import GlobalScaleParams, ScaleReport, scale_global, scale_local
-from .filters.smooth import SmoothFitParams, SmoothFitReport, smooth_fit
-from .filters.springs import SpringParams, SpringReport, spring_deform
-from .head import GenericHead
-from .transforms import Similarity, fit_similarity
+from ..errors import InputError
+from ..head import GenericHead
+from ..transforms import Similarity, fit_similarity
+from .cavity import CavityParams, CavityReport, insert_points
+from .improve import ImproveParams, ImproveReport, improve_mesh
+from .quality import make_mesh, mesh_arrays
+from .scale import GlobalScaleParams, ScaleReport, scale_global, scale_local
+from .smooth import SmoothFitParams, SmoothFitReport, smooth_fit
+from .springs import SpringParams, SpringReport, spring_deform
 
 
 def _fine_defaults() -> CavityParams:

@@ -16,12 +16,12 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from .deform import DeformParams, DeformReport, deform
-from .evaluate import Evaluation, EvaluationParams, evaluate, face_region
-from .head import GenericHead
-from .synth import Subject
-from .raycasting import raycasting_scene
-from .transforms import Similarity
+from ..capture.synth import Subject
+from ..filters.deform import DeformParams, DeformReport, deform
+from ..head import GenericHead
+from ..raycasting import raycasting_scene
+from ..transforms import Similarity
+from .scan import Evaluation, EvaluationParams, evaluate, face_region
 
 NOISE_CM = 0.05
 ICT_HEAD_HEIGHT_CM = 24.0

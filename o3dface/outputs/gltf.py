@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from .errors import MeshError
+from ..errors import MeshError
 
 _FLOAT, _UINT = 5126, 5125
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963

@@ -25,10 +25,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import open3d as o3d
 
-from .errors import InputError
-from .filters.quality import make_mesh
-from .raycasting import float_tensor, mesh_scene
-from .transforms import Similarity, fit_similarity
+from ..errors import InputError
+from ..filters.quality import make_mesh
+from ..raycasting import float_tensor, mesh_scene
+from ..transforms import Similarity, fit_similarity
 
 # Table 1's regions, as the pairs of labels whose joining lines carry their test points.
 _EYES = ("right_eye_outer", "right_eye_inner", "left_eye_inner", "left_eye_outer", "nose_bridge")
@@ -338,8 +338,8 @@ def write_evaluation(result: Evaluation, model: o3d.geometry.TriangleMesh, scan:
     distances and the model-beside-scan sheet, in `out_dir`. Returns name -> path."""
     from pathlib import Path
 
+    from ..io import jsonable, write_json
     from .figures import comparison_sheet, heat_map, histogram
-    from .io import jsonable, write_json
     out = Path(out_dir)
     aligned = o3d.geometry.TriangleMesh(model)
     aligned.vertices = o3d.utility.Vector3dVector(result.alignment.apply(np.asarray(model.vertices)))

@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from .io import write_image
-from .render import RenderParams, intrinsics, orbit_pose, raycast
+from ..io import write_image
+from ..render import RenderParams, intrinsics, orbit_pose, raycast
 
 VIEWS = (("front", 0.0), ("three-quarter", 45.0), ("profile", 90.0))
 

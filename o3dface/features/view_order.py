@@ -19,7 +19,7 @@ from itertools import combinations
 
 import numpy as np
 
-from .io import Features
+from ..io import Features
 
 #: Labels two views must share for their affine residual to mean anything (an affine
 #: map fits three points exactly).

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .calib.observations import Observations
-from .errors import InputError
-from .io import Cameras, write_text
+from ..calib.observations import Observations
+from ..errors import InputError
+from ..io import Cameras, write_text
 
 COLMAP_FILES = ("cameras.txt", "images.txt", "points3D.txt")
 COLMAP_PIXEL_OFFSET = 0.5  # COLMAP's pixel centres are at half integers, ours at integers

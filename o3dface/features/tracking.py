@@ -29,8 +29,8 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .errors import InputError
-from .parallel import in_parallel
+from ..errors import InputError
+from ..parallel import in_parallel
 
 
 REFINE_CHUNK = 1024  # sightings re-measured at once: the patch arrays stay a few MB however many views see them
