@@ -237,3 +237,32 @@ def test_sensor_noise_under_jpeg_keeps_most_of_the_clean_capture_s_tracks(tmp_pa
         _, errors = _triangulate(tracks, read_cameras(folder / "cameras.json"))
         assert np.median(errors[s2[tracks.track]]) < 1.0
     assert counts["noisy"] >= 0.5 * counts["clean"]  # measured: 0.58; without the smoothing 0.27
+
+
+
+def test_s2_tracks_cover_the_face_more_closely_at_2048_than_at_1024(tmp_path):
+    """Every pixel size of the tracking is for a 1024-pixel image and scales with it: a
+    Harris window and a forward-backward distance held in pixels found finer texture at
+    2048² and lost the tracks of the eyelids' creases and the nose's sides."""
+    from scipy.spatial import cKDTree
+    subject, gaps = load_subject("ict:2"), {}
+    capture = CaptureConditions(lighting=True, background="clutter", sensor_noise=2.0, jpeg_quality=90)
+    for size in (1024, 2048):
+        folder = tmp_path / str(size)
+        make_dataset(subject, folder, SynthParams(views=5, yaw_deg=30, noise_px=0.5, size=(size, size), seed=0,
+                                                  capture=capture))
+        images = {p.name: read_image(p) for p in sorted((folder / "images").iterdir())}
+        cameras, landmarks = read_cameras(folder / "cameras.json"), read_landmarks(folder / "landmarks.json")
+        tracks = build_tracks(images, read_features(folder / "features.json"))
+        points, _ = _triangulate(tracks, cameras)
+        points = points[[label is None for label in tracks.labels]]
+        o3d.utility.random.seed(0)
+        scan = read_mesh(folder / "scan.ply").sample_points_uniformly(50_000, use_triangle_normal=True)
+        samples, normals = np.asarray(scan.points), np.asarray(scan.normals)
+        lm = landmarks.points
+        centre = (lm["nose_tip"] + lm["nose_bridge"]) / 2
+        radius = 1.1 * np.linalg.norm(lm["right_eye_outer"] - lm["left_eye_outer"])
+        face = samples[(np.linalg.norm(samples - centre, axis=1) < radius) & (normals[:, 2] > 0)]
+        gaps[size] = np.percentile(cKDTree(points).query(face)[0], 95)  # scan units
+    assert gaps[2048] < 0.95 * gaps[1024]  # measured 0.83; 1.00 with both held at their 1024² pixels
+
