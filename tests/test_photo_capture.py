@@ -1,6 +1,5 @@
 """What photo-like captures add to the tracks and how the calibration copes: the still
 room behind the head, the moving lips and jaw of a talking subject."""
-from dataclasses import replace
 
 import numpy as np
 import pytest
