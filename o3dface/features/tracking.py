@@ -79,15 +79,16 @@ class TrackingParams:
     of those views moved at least ten times as far is the room behind the head (a fixed
     camera sees the background still), not the face; measured on ict:1 under the photo
     preset: 184 of 4,500 tracks. Every size in pixels is for a 1024-pixel image and
-    scales with it, the Harris window and the forward-backward distance included: held
-    at 5 px and 0.3 px, 2048² found corners on finer texture and lost the tracks of the
-    eyelids' creases and the nose's sides (photo-like, 9 views: the S2 points closer to
-    the scan, p95 0.0054 -> 0.0025 on ict:2, but the face RMS 0.0041 at 1024² -> 0.0049;
-    scaled: 0.0042; ict:3 0.0037 -> 0.0047 -> 0.0034, the sample 0.0084 -> 0.0056 ->
-    0.0044). Over the grid's 21 heads (plain, 9 views), held -> scaled: 2048² RMS median
-    0.0043 -> 0.0042, 10 heads better by more than 0.0005, none worse; 768² 0.0044 ->
-    0.0042 (max 0.0120 -> 0.0114); 640x480 0.0088 -> 0.0092 (max 0.0201 -> 0.0210; 7
-    heads better by more than 0.001, 6 worse)."""
+    scales with it, the Harris window included; the forward-backward distance grows with
+    larger images but never falls below `max_back_px` (Lucas-Kanade's own noise is in
+    pixels). Held at 5 px and 0.3 px, 2048² found corners on finer texture and lost the
+    tracks of the eyelids' creases and the nose's sides (photo-like, 9 views: the S2
+    points closer to the scan, p95 0.0054 -> 0.0025 on ict:2, but the face RMS 0.0041 at
+    1024² -> 0.0049; scaled: 0.0042; ict:3 0.0037 -> 0.0047 -> 0.0034, the sample 0.0084
+    -> 0.0056 -> 0.0044). Over the grid's 21 heads (plain, 9 views), held -> scaled:
+    2048² RMS median 0.0043 -> 0.0042, 10 heads better by more than 0.0005, none worse;
+    768² 0.0044 -> 0.0041; 640x480 0.0088 -> 0.0093, max 0.0201 -> 0.0171 (the distance
+    scaled down as well: 0.0092, max 0.0210)."""
     max_corners: int = 4000
     quality: float = 1e-4
     min_distance_px: float = 4.0
@@ -390,7 +391,7 @@ def _step(image_a, image_b, xa, s1_a, s1_b, mask_b, params: TrackingParams, scal
     if ok.any():  # tracked back only where every test so far passed (each point is tracked on its own)
         back, found_back, _ = cv2.calcOpticalFlowPyrLK(crop_b, crop_a, pb[ok], pa[ok].copy(), **lk)
         ok[ok] &= (found_back.ravel() == 1) & (np.linalg.norm(back.reshape(-1, 2) + origin - xa[ok], axis=1)
-                                               <= params.max_back_px * scale)
+                                               <= params.max_back_px * max(scale, 1.0))
     ok[ok] &= _epipolar_inliers(xa[ok], xb[ok], s1_a, s1_b, params, scale)
     ok[ok] &= consistent_disparity(xa[ok], xb[ok], params, scale)
     return xb, ok
