@@ -9,6 +9,7 @@ import pytest
 from o3dface.capture.conditions import CaptureConditions
 from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.errors import InputError
+from o3dface.evaluation.scan import face_cloud, face_region
 from o3dface.features.points import (ClickParams, TrackParams, Tracks, build_tracks, match_patch, match_points,
                                      refine_clicks)
 from o3dface.features.tracking import TrackingReport, fundamental_magsac, track_points
@@ -256,13 +257,8 @@ def test_s2_tracks_cover_the_face_more_closely_at_2048_than_at_1024(tmp_path):
         tracks = build_tracks(images, read_features(folder / "features.json"))
         points, _ = _triangulate(tracks, cameras)
         points = points[[label is None for label in tracks.labels]]
-        o3d.utility.random.seed(0)
-        scan = read_mesh(folder / "scan.ply").sample_points_uniformly(50_000, use_triangle_normal=True)
-        samples, normals = np.asarray(scan.points), np.asarray(scan.normals)
-        lm = landmarks.points
-        centre = (lm["nose_tip"] + lm["nose_bridge"]) / 2
-        radius = 1.1 * np.linalg.norm(lm["right_eye_outer"] - lm["left_eye_outer"])
-        face = samples[(np.linalg.norm(samples - centre, axis=1) < radius) & (normals[:, 2] > 0)]
+        centre, radius = face_region(landmarks.points, 1.1)
+        face = np.asarray(face_cloud(read_mesh(folder / "scan.ply"), centre, radius, 50_000, seed=0).points)
         gaps[size] = np.percentile(cKDTree(points).query(face)[0], 95)  # scan units
     assert gaps[2048] < 0.95 * gaps[1024]  # measured 0.83; 1.00 with both held at their 1024² pixels
 

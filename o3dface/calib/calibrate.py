@@ -229,12 +229,9 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
     if not trusted.all() and _rigid(errors, trusted[every.track], params.suspect_ratio):
         trusted[:] = True
     if params.refine_all and not core.all():
-        result = bundle_adjust(result.K, result.R, result.t, np.where(trusted[:, None], points, np.nan),
-                               every.select(all_inliers), reference, frame.scale, replace(params.bundle, hold_focal=held))
+        result, points, all_inliers, errors = _refit(result, every, trusted, points, all_inliers, reference, frame,
+                                                     replace(params.bundle, hold_focal=held), threshold)
         _check_result(result, frame, params, metric.K[0, 0] * frame.scale, held)
-        result = replace(result, points=result.points[trusted])
-        on_trusted = trusted[every.track]
-        points, all_inliers, errors = _all_points(result, every, trusted, on_trusted, all_inliers[on_trusted], threshold)
         timings["bundle_all"], clock = time.perf_counter() - clock, time.perf_counter()
     kept = trusted
     if params.trim_fraction < 1 and not held:
@@ -271,11 +268,8 @@ def _trimmed_adjustment(result, every: Observations, candidates, points, inliers
         if np.count_nonzero(best != kept) < 0.01 * np.count_nonzero(best):
             break
         kept = best
-        result = bundle_adjust(result.K, result.R, result.t, np.where(kept[:, None], points, np.nan),
-                               every.select(inliers), reference, frame.scale, params.bundle)
-        result = replace(result, points=result.points[kept])
-        on_kept = kept[every.track]
-        points, inliers, errors = _all_points(result, every, kept, on_kept, inliers[on_kept], threshold)
+        result, points, inliers, errors = _refit(result, every, kept, points, inliers, reference, frame,
+                                                 params.bundle, threshold)
     rmse = float(np.sqrt(np.mean(errors[inliers] ** 2))) * frame.scale
     return replace(result, rmse=rmse), points, inliers, errors, kept
 
@@ -437,6 +431,18 @@ def _drop_outliers(result, obs: Observations, inliers: np.ndarray, threshold_px:
     points = result.points.copy()
     points[np.bincount(obs.track[inliers], minlength=len(points)) < 2] = np.nan
     return points
+
+
+def _refit(result, every: Observations, subset, points, inliers, reference: int, frame: ImageFrame,
+           bundle: BundleParams, threshold: float):
+    """The cameras adjusted again over the tracks of `subset` ((n_tracks,) bool), from
+    their `points` and `inliers` sightings, then every track's point with them
+    (`_all_points`): (result, points, inliers, errors)."""
+    result = bundle_adjust(result.K, result.R, result.t, np.where(subset[:, None], points, np.nan),
+                           every.select(inliers), reference, frame.scale, bundle)
+    result = replace(result, points=result.points[subset])
+    on_subset = subset[every.track]
+    return (result, *_all_points(result, every, subset, on_subset, inliers[on_subset], threshold))
 
 
 def _all_points(result, every: Observations, core, on_core, core_inliers, threshold: float):

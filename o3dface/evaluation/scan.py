@@ -226,9 +226,9 @@ def align(model, model_landmarks, scan, scan_landmarks, params: EvaluationParams
         return sim
     centre, radius = face_region({k: np.asarray(v, float) for k, v in scan_landmarks.items()},
                                  params.face_radius)
-    source = _face_cloud(make_mesh(sim.apply(np.asarray(model.vertices)), np.asarray(model.triangles)),
+    source = face_cloud(make_mesh(sim.apply(np.asarray(model.vertices)), np.asarray(model.triangles)),
                          centre, radius, 20_000, params.seed)
-    target = _face_cloud(scan, centre, radius, 50_000, params.seed)
+    target = face_cloud(scan, centre, radius, 50_000, params.seed)
     icp = o3d.pipelines.registration.registration_icp(
         source, target, 0.1 * radius, np.eye(4),
         o3d.pipelines.registration.TransformationEstimationPointToPlane(),
@@ -277,11 +277,11 @@ def _front_depth(mesh, scene, points: np.ndarray) -> np.ndarray:
 
 
 def _face_distances(sampled, target_scene, centre, radius, params) -> np.ndarray:
-    points = np.asarray(_face_cloud(sampled, centre, radius, params.samples, params.seed).points)
+    points = np.asarray(face_cloud(sampled, centre, radius, params.samples, params.seed).points)
     return target_scene.compute_distance(float_tensor(points)).numpy().astype(float)
 
 
-def _face_cloud(mesh, centre, radius, n, seed) -> o3d.geometry.PointCloud:
+def face_cloud(mesh, centre, radius, n, seed) -> o3d.geometry.PointCloud:
     """Uniform samples of the mesh's face region (near `centre`, normal towards +z)."""
     o3d.utility.random.seed(seed)
     cloud = mesh.sample_points_uniformly(n, use_triangle_normal=True)
