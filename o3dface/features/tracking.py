@@ -33,7 +33,7 @@ from ..errors import InputError
 from ..parallel import in_parallel
 
 
-REFINE_CHUNK = 1024  # sightings re-measured at once: the patch arrays stay a few MB however many views see them
+REFINE_CHUNK = 256  # sightings re-measured at once: the patch arrays stay in the core's cache (1024: 22 % slower)
 
 
 @dataclass(frozen=True)
@@ -148,30 +148,45 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
     from the middle outwards: each seeds the corners not already near a track's sighting
     there and follows them towards both ends of the turn."""
     params.check()
-    images = normalised_contrast((_presmoothed(g, params, scale) for g in grey), params.contrast_px * scale)
-    masks = [face_mask(g.shape, xy, params.margin, params.forehead) for g, xy in zip(grey, s1_xy)]
-    n = len(images)
+    n = len(grey)
+
+    def prepare(view: int):
+        image = normalised_contrast([_presmoothed(grey[view], params, scale)], params.contrast_px * scale)[0]
+        mask = face_mask(grey[view].shape, s1_xy[view], params.margin, params.forehead)
+        corners = harris_corners(image, mask, params, scale)
+        return image, mask, corners, _relative_response(image, corners, params)
+
+    images, masks, corners_in, responses = zip(*in_parallel(prepare, range(n)))
     positions, seeds, strength = np.full((0, n, 2), np.nan), np.zeros(0, np.int64), np.zeros(0)
     seeded, steps, followed, kept = [], [], [], []
     for view in sorted(range(n), key=lambda v: (abs(v - (n - 1) / 2), v)):
-        corners = harris_corners(images[view], masks[view], params, scale)
+        corners, response = corners_in[view], responses[view]
         held = positions[:, view][np.isfinite(positions[:, view, 0])]
         if len(held) and len(corners):
-            corners = corners[cKDTree(held).query(corners)[0] >= params.min_distance_px * scale]
-        strength = np.concatenate([strength, _relative_response(images[view], corners, params)])
+            far = cKDTree(held).query(corners)[0] >= params.min_distance_px * scale
+            corners, response = corners[far], response[far]
+        strength = np.concatenate([strength, response])
         new = np.full((len(corners), n, 2), np.nan)
         new[:, view] = corners
         seeded.append(len(corners))
-        for direction in (-1, 1):
-            alive, a = np.arange(len(corners)), view
+
+        def follow(direction: int) -> list[tuple]:
+            """Track the new corners from `view` to one end of the turn, step by step; each
+            direction fills its own views' columns of `new`."""
+            record, alive, a = [], np.arange(len(corners)), view
             while len(alive) and 0 <= a + direction < n:
                 b = a + direction
                 xy, ok = _step(images[a], images[b], new[alive, a], s1_xy[a], s1_xy[b], masks[b], params, scale)
-                steps.append((a, b))
-                followed.append(len(alive))
-                kept.append(int(ok.sum()))
+                record.append(((a, b), len(alive), int(ok.sum())))
                 new[alive[ok], b] = xy[ok]
                 alive, a = alive[ok], b
+            return record
+
+        for record in in_parallel(follow, (-1, 1)):
+            for step, count, good in record:
+                steps.append(step)
+                followed.append(count)
+                kept.append(good)
         positions = np.concatenate([positions, new])
         seeds = np.concatenate([seeds, np.full(len(new), view)])
     positions = _refine_to_seed(positions, seeds, images, params, scale)
