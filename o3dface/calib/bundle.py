@@ -10,11 +10,13 @@ camera parameter: at most 3 + 6 x views), poses updated on the rotation manifold
 as scipy's sparse `least_squares` with finite differences (the same focal length to
 1e-4 %), the calibration's three adjustments in 0.8 s where that took 4.5 s. A sighting
 touches the intrinsics, one view's pose and one point, so the normal equations are
-assembled a view at a time and the Schur complement a pair of views at a time, over the
-points both see, never as a (sightings x all camera parameters) matrix: the adjustment
-over all 5,500 tracks of the sample at 9 views (23,600 sightings) in 1.2 s of CPU
-against 2.1-2.9 s with the dense assembly, over all 16,300 at 33 views (154,000
-sightings) in 10 s against 23 s.
+assembled a view at a time, never as a (sightings x all camera parameters) matrix, and
+the Schur complement a run of points at a time, as one matrix product over the band of
+views those points are seen in (a track's views are consecutive): the adjustment over
+all 5,500 tracks of the sample at 9 views (23,600 sightings) in 1.2 s of CPU against
+2.1-2.9 s with the dense assembly, over all 16,300 at 33 views (154,000 sightings) in
+10 s against 23 s with a sum a pair of views at a time, whose Schur complement took
+81 ms a step at 33 views where the bands take 32 (9 views: 4.6 and 5.6 ms).
 
 Gauge: the reference view's pose is held (R = I, t = 0 in the frame of
 `selfcalib.to_reference_frame`), and the scale by holding the largest translation
@@ -29,6 +31,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .observations import Observations
+
+SCHUR_CHUNK_BYTES = 1 << 20  # each dense block of a run of points: about a core's cache
 
 
 @dataclass(frozen=True)
@@ -71,8 +75,8 @@ def bundle_adjust(K, R, t, points, obs: Observations, reference: int, unit_px: f
     free = _free_columns(len(R), reference, t, 3 if params.free_principal_point else 1, params.hold_focal)
     residual = state.residuals(obs)
     cost, damping, steps = float(residual @ residual), 1e-3, 0
-    pairs = _ViewPairs(obs, len(R))
-    system = _NormalEquations(state, obs, residual, free, pairs)  # always linearised at `state`
+    sightings = _Sightings(obs, len(R), free.n_intrinsic + 6)
+    system = _NormalEquations(state, obs, residual, free, sightings)  # always linearised at `state`
     for steps in range(1, params.max_evaluations + 1):
         trial = state.moved(*system.solve(damping), free)
         trial_residual = trial.residuals(obs)
@@ -80,7 +84,7 @@ def bundle_adjust(K, R, t, points, obs: Observations, reference: int, unit_px: f
         if trial_cost < cost:
             converged = cost - trial_cost < params.tolerance * cost
             state, residual, cost, damping = trial, trial_residual, trial_cost, max(damping / 10, 1e-12)
-            system = _NormalEquations(state, obs, residual, free, pairs)
+            system = _NormalEquations(state, obs, residual, free, sightings)
             if converged:
                 break
         else:
@@ -145,21 +149,35 @@ def _free_columns(n_views: int, reference: int, t: np.ndarray, n_intrinsic: int,
     return _Columns(n_views, n_intrinsic, held)
 
 
-class _ViewPairs:
-    """Each view's sightings (`by_view`), and for every pair of views (v <= w) the
-    sightings in v and in w of the points both see: the Schur complement's (v, w) block
-    sums over exactly those points."""
+class _Sightings:
+    """Each view's sightings (`by_view`, for the camera blocks), and for the Schur
+    complement the sightings in runs of points (`by_point`, `chunks`). A point is seen
+    once a view, and a track's views are consecutive in the turn, so the points are
+    ordered by their first and last views: a run's sightings then lie in a narrow band
+    of views. Each chunk: its start and end in `by_point`, its rows (3 a point), its
+    first view and width (q columns a view in the band) and the flat index of each value
+    of its (k, 3, q) blocks in its dense layout."""
 
-    def __init__(self, obs: Observations, n_views: int):
+    def __init__(self, obs: Observations, n_views: int, q: int):
         order = np.lexsort((obs.track, obs.view))
-        self.by_view = by_view = np.split(order, np.searchsorted(obs.view[order], np.arange(1, n_views)))
-        self.pairs = []
-        for v in range(n_views):
-            for w in range(v, n_views):
-                _, a, b = np.intersect1d(obs.track[by_view[v]], obs.track[by_view[w]], assume_unique=True,
-                                         return_indices=True)
-                if len(a):
-                    self.pairs.append((v, w, by_view[v][a], by_view[w][b]))
+        self.by_view = np.split(order, np.searchsorted(obs.view[order], np.arange(1, n_views)))
+        n_points = int(obs.track.max()) + 1 if len(obs.track) else 0
+        first, last = np.full(n_points, n_views), np.full(n_points, -1)
+        np.minimum.at(first, obs.track, obs.view)
+        np.maximum.at(last, obs.track, obs.view)
+        self.by_point = np.lexsort((obs.track, last[obs.track], first[obs.track]))
+        track, view = obs.track[self.by_point], obs.view[self.by_point]
+        rank = np.r_[0, np.cumsum(track[1:] != track[:-1])] if len(track) else track  # 0, 0, 1, 1, 1, 2, ...
+        per_chunk = max(16, SCHUR_CHUNK_BYTES // (3 * n_views * q * 8))
+        bounds = np.searchsorted(rank, np.arange(0, rank[-1] + 1 if len(rank) else 0, per_chunk))
+        self.q, self.chunks = q, []
+        for a, b in zip(bounds, [*bounds[1:], len(rank)]):
+            low, high = view[a:b].min(), view[a:b].max()
+            width = (high - low + 1) * q
+            rows = (3 * (rank[a:b] - rank[a]))[:, None, None] + np.arange(3)[None, :, None]
+            columns = (q * (view[a:b] - low))[:, None, None] + np.arange(q)[None, None, :]
+            self.chunks.append((a, b, 3 * (rank[b - 1] - rank[a] + 1), low * q, width,
+                                (rows * width + columns).ravel()))
 
 
 class _NormalEquations:
@@ -169,7 +187,8 @@ class _NormalEquations:
     each pair of views, over the points both see: its cost grows with the sightings and
     the views' overlap, not with sightings x views."""
 
-    def __init__(self, state: _State, obs: Observations, residual: np.ndarray, free: _Columns, pairs: _ViewPairs):
+    def __init__(self, state: _State, obs: Observations, residual: np.ndarray, free: _Columns,
+                 sightings: _Sightings):
         Y, R = state.camera(obs), state.R  # R: (n, 3, 3) per view
         f, z = state.K[0, 0], Y[:, 2]
         k = len(z)
@@ -188,17 +207,17 @@ class _NormalEquations:
                                        free.n_intrinsic + 6 * np.arange(len(R))[:, None] + np.arange(6)], axis=1)
         r = residual.reshape(-1, 2)
         U, gc = np.zeros((free.n_total, free.n_total)), np.zeros(free.n_total)
-        for columns, sightings in zip(self.columns, pairs.by_view):  # one matrix product a view
-            J = values[sightings].reshape(-1, values.shape[2])  # (2 k_v, q)
+        for columns, in_view in zip(self.columns, sightings.by_view):  # one matrix product a view
+            J = values[in_view].reshape(-1, values.shape[2])  # (2 k_v, q)
             U[np.ix_(columns, columns)] += J.T @ J
-            gc[columns] += J.T @ r[sightings].ravel()
+            gc[columns] += J.T @ r[in_view].ravel()
         self.U, self.gc = U[np.ix_(free.index, free.index)], gc[free.index]
         Jp = dY @ R[obs.view]                              # (k, 2, 3)
         JpT = np.swapaxes(Jp, 1, 2)
         self.B = JpT @ values                              # (k, 3, q): W's block of each sighting, transposed
         self.V = _sum_by(obs.track, JpT @ Jp, len(state.points))
         self.gp = _sum_by(obs.track, (JpT @ r[:, :, None])[..., 0], len(state.points))
-        self.obs, self.free, self.pairs = obs, free, pairs
+        self.obs, self.free, self.sightings = obs, free, sightings
 
     def solve(self, damping: float) -> tuple[np.ndarray, np.ndarray]:
         """Levenberg-Marquardt step (camera (c,), points (m, 3)) for the damping λ:
@@ -228,15 +247,22 @@ class _NormalEquations:
         return np.sqrt(np.abs(np.diag(covariance)[:self.free.n_intrinsic]))
 
     def _schur(self, U: np.ndarray, V_inv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """U - Σ_points W V⁻¹ Wᵀ, and V⁻¹ Wᵀ per sighting (k, 3, q)."""
+        """U - Σ_points W V⁻¹ Wᵀ, and V⁻¹ Wᵀ per sighting (k, 3, q). A run of points at a
+        time, W and V⁻¹ W are laid out dense (3 rows a point, q columns a view): one
+        matrix product gives every pair of views' block."""
         VB = V_inv[self.obs.track] @ self.B
-        q = self.B.shape[2]
+        n, q = self.columns.shape
+        by_point, per = self.sightings.by_point, 3 * q
+        sorted_vb, sorted_b = VB[by_point].ravel(), self.B[by_point].ravel()
+        blocks = np.zeros((n * q, n * q))
+        for a, b, rows, start, width, flat in self.sightings.chunks:
+            dense_vb, dense_b = np.zeros((2, rows * width))
+            dense_vb[flat], dense_b[flat] = sorted_vb[a * per:b * per], sorted_b[a * per:b * per]
+            band = slice(start, start + width)
+            blocks[band, band] += dense_vb.reshape(rows, width).T @ dense_b.reshape(rows, width)
         full = np.zeros((self.free.n_total, self.free.n_total))
-        for v, w, a, b in self.pairs.pairs:
-            block = VB[a].reshape(-1, q).T @ self.B[b].reshape(-1, q)  # Σ over their points of W_v V⁻¹ W_wᵀ
-            full[np.ix_(self.columns[v], self.columns[w])] += block
-            if v != w:
-                full[np.ix_(self.columns[w], self.columns[v])] += block.T
+        index = self.columns.ravel()
+        np.add.at(full, (index[:, None], index[None, :]), blocks)  # the views' intrinsic columns are one
         return U - full[np.ix_(self.free.index, self.free.index)], VB
 
 

@@ -91,9 +91,16 @@ def select_reference_pair(obs: Observations, unit_px: float, params: ProjectiveP
     """The pair of views with the best RANSAC inlier count weighted by parallax (full
     weight from `full_parallax_px` on: a wide baseline triangulates better).
 
-    Returns (a, b, F (3,3) with x_b^T F x_a = 0, inlier tracks (c,) int)."""
+    Returns (a, b, F (3,3) with x_b^T F x_a = 0, inlier tracks (c,) int). A pair's
+    score is at most its count of common points, so the pairs are tried from the most
+    shared points down and the search stops below the best score so far (of equal
+    scores, the first pair in (a, b) order wins)."""
     best, reasons = None, set()
-    for a, b in itertools.combinations(range(obs.n_views), 2):
+    seen = coo_matrix((np.ones(len(obs.view)), (obs.view, obs.track)), shape=(obs.n_views, obs.n_tracks)).tocsr()
+    shared = (seen @ seen.T).toarray()
+    for a, b in sorted(itertools.combinations(range(obs.n_views), 2), key=lambda pair: -shared[pair]):
+        if best is not None and shared[a, b] < best[0]:
+            break
         common, xa, xb = common_tracks(obs, a, b)
         if len(common) < params.min_common:
             reasons.add(f"fewer than {params.min_common} points common to two views")
@@ -113,7 +120,7 @@ def select_reference_pair(obs: Observations, unit_px: float, params: ProjectiveP
                 reasons.add(f"fewer than {params.min_common} points agree with one fundamental matrix")
                 continue
             score = inl.sum() * min(parallax * unit_px / params.full_parallax_px, 1.0)
-            if best is None or score > best[0]:
+            if best is None or score > best[0] or (score == best[0] and (a, b) < best[1:3]):
                 best = (score, a, b, F, inl, common)
     if best is None:
         raise DegenerateInputError("observations", "; ".join(sorted(reasons)) or "no views")
@@ -176,8 +183,10 @@ def triangulate(P: np.ndarray, obs: Observations, n_tracks: int) -> np.ndarray:
     Pv = P[obs.view]
     rows = np.concatenate([obs.xy[:, :1] * Pv[:, 2] - Pv[:, 0], obs.xy[:, 1:] * Pv[:, 2] - Pv[:, 1]])
     rows /= np.linalg.norm(rows, axis=1, keepdims=True)
-    A = np.zeros((n_tracks, 4, 4))
-    np.add.at(A, np.concatenate([obs.track, obs.track]), np.einsum("ki,kj->kij", rows, rows))
+    track = np.concatenate([obs.track, obs.track])
+    A = np.empty((n_tracks, 4, 4))
+    for i, j in zip(*np.triu_indices(4)):  # the symmetric sums by track, one entry at a time
+        A[:, i, j] = A[:, j, i] = np.bincount(track, rows[:, i] * rows[:, j], minlength=n_tracks)
     X = np.linalg.eigh(A)[1][..., 0]
     X[np.bincount(obs.track, minlength=n_tracks) < 2] = np.nan
     return X
@@ -232,7 +241,16 @@ def _refine_camera(P: np.ndarray, X: np.ndarray, x: np.ndarray, threshold: float
         projected = X @ p.reshape(3, 4).T
         return (projected[:, :2] / projected[:, 2:] - x).ravel()
 
-    refined = least_squares(residuals, P.ravel(), loss="huber", f_scale=threshold, method="trf", max_nfev=50).x
+    def jacobian(p):  # ∂(u, v)/∂P: u = P₀·X / P₂·X, v = P₁·X / P₂·X
+        projected = X @ p.reshape(3, 4).T
+        w = projected[:, 2:]
+        J = np.zeros((len(X), 2, 3, 4))
+        J[:, 0, 0], J[:, 1, 1] = X / w, X / w
+        J[:, :, 2] = -(projected[:, :2] / w ** 2)[:, :, None] * X[:, None, :]
+        return J.reshape(2 * len(X), 12)
+
+    refined = least_squares(residuals, P.ravel(), jac=jacobian, loss="huber", f_scale=threshold, method="trf",
+                            max_nfev=50).x
     return refined.reshape(3, 4) / np.linalg.norm(refined)
 
 
