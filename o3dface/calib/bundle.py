@@ -75,7 +75,7 @@ def bundle_adjust(K, R, t, points, obs: Observations, reference: int, unit_px: f
     free = _free_columns(len(R), reference, t, 3 if params.free_principal_point else 1, params.hold_focal)
     residual = state.residuals(obs)
     cost, damping, steps = float(residual @ residual), 1e-3, 0
-    sightings = _Sightings(obs, len(R), free.n_intrinsic + 6)
+    sightings = _Sightings(obs, len(R), len(points), free.n_intrinsic + 6)
     system = _NormalEquations(state, obs, residual, free, sightings)  # always linearised at `state`
     for steps in range(1, params.max_evaluations + 1):
         trial = state.moved(*system.solve(damping), free)
@@ -158,26 +158,43 @@ class _Sightings:
     first view and width (q columns a view in the band) and the flat index of each value
     of its (k, 3, q) blocks in its dense layout."""
 
-    def __init__(self, obs: Observations, n_views: int, q: int):
-        order = np.lexsort((obs.track, obs.view))
-        self.by_view = np.split(order, np.searchsorted(obs.view[order], np.arange(1, n_views)))
-        n_points = int(obs.track.max()) + 1 if len(obs.track) else 0
+    def __init__(self, obs: Observations, n_views: int, n_points: int, q: int):
+        self.n_views, self.n_points = n_views, n_points
+        self.view_order = np.lexsort((obs.track, obs.view))
+        self.by_view = np.split(self.view_order, np.searchsorted(obs.view[self.view_order], np.arange(1, n_views)))
+        self.view_starts, self.views_seen = _runs(obs.view[self.view_order])
         first, last = np.full(n_points, n_views), np.full(n_points, -1)
         np.minimum.at(first, obs.track, obs.view)
         np.maximum.at(last, obs.track, obs.view)
         self.by_point = np.lexsort((obs.track, last[obs.track], first[obs.track]))
-        track, view = obs.track[self.by_point], obs.view[self.by_point]
-        rank = np.r_[0, np.cumsum(track[1:] != track[:-1])] if len(track) else track  # 0, 0, 1, 1, 1, 2, ...
+        view = obs.view[self.by_point]
+        self.point_starts, self.points_seen = _runs(obs.track[self.by_point])
+        rank = np.repeat(np.arange(len(self.point_starts)), np.diff(np.r_[self.point_starts, len(view)]))  # 0, 0, 1, ...
         per_chunk = max(16, SCHUR_CHUNK_BYTES // (3 * n_views * q * 8))
-        bounds = np.searchsorted(rank, np.arange(0, rank[-1] + 1 if len(rank) else 0, per_chunk))
-        self.q, self.chunks = q, []
-        for a, b in zip(bounds, [*bounds[1:], len(rank)]):
+        bounds = self.point_starts[::per_chunk]
+        self.chunks = []
+        for a, b in zip(bounds, [*bounds[1:], len(view)]):
             low, high = view[a:b].min(), view[a:b].max()
             width = (high - low + 1) * q
             rows = (3 * (rank[a:b] - rank[a]))[:, None, None] + np.arange(3)[None, :, None]
             columns = (q * (view[a:b] - low))[:, None, None] + np.arange(q)[None, None, :]
             self.chunks.append((a, b, 3 * (rank[b - 1] - rank[a] + 1), low * q, width,
                                 (rows * width + columns).ravel()))
+
+    def sum_by_point(self, values: np.ndarray) -> np.ndarray:
+        """(n_points, ...) sums of the sightings' (k, ...) `values` by point."""
+        return self._sum(values, self.by_point, self.point_starts, self.points_seen, self.n_points)
+
+    def sum_by_view(self, values: np.ndarray) -> np.ndarray:
+        """(n_views, ...) sums of the sightings' (k, ...) `values` by view."""
+        return self._sum(values, self.view_order, self.view_starts, self.views_seen, self.n_views)
+
+    @staticmethod
+    def _sum(values, order, starts, seen, n) -> np.ndarray:
+        out = np.zeros((n,) + values.shape[1:])
+        if len(order):
+            out[seen] = np.add.reduceat(values[order], starts, axis=0)
+        return out
 
 
 class _NormalEquations:
@@ -215,8 +232,8 @@ class _NormalEquations:
         Jp = dY @ R[obs.view]                              # (k, 2, 3)
         JpT = np.swapaxes(Jp, 1, 2)
         self.B = JpT @ values                              # (k, 3, q): W's block of each sighting, transposed
-        self.V = _sum_by(obs.track, JpT @ Jp, len(state.points))
-        self.gp = _sum_by(obs.track, (JpT @ r[:, :, None])[..., 0], len(state.points))
+        self.V = sightings.sum_by_point(JpT @ Jp)
+        self.gp = sightings.sum_by_point((JpT @ r[:, :, None])[..., 0])
         self.obs, self.free, self.sightings = obs, free, sightings
 
     def solve(self, damping: float) -> tuple[np.ndarray, np.ndarray]:
@@ -226,14 +243,12 @@ class _NormalEquations:
         V_inv = _block_inverse(self.V + damping * self.V * np.eye(3))
         S, VB = self._schur(U, V_inv)
         WVi_gp = np.zeros(self.free.n_total)
-        np.add.at(WVi_gp, self.columns, _sum_by(self.obs.view, np.einsum("kiq,ki->kq", VB, self.gp[self.obs.track]),
-                                                len(self.columns)))
+        np.add.at(WVi_gp, self.columns, self.sightings.sum_by_view(np.einsum("kiq,ki->kq", VB, self.gp[self.obs.track])))
         WVi_gp = WVi_gp[self.free.index]
         camera = -np.linalg.solve(S, self.gc - WVi_gp)
         full = np.zeros(self.free.n_total)
         full[self.free.index] = camera
-        Wt_camera = _sum_by(self.obs.track, np.einsum("kiq,kq->ki", self.B, full[self.columns[self.obs.view]]),
-                            len(self.V))
+        Wt_camera = self.sightings.sum_by_point(np.einsum("kiq,kq->ki", self.B, full[self.columns[self.obs.view]]))
         points = -np.einsum("mij,mj->mi", V_inv, self.gp + Wt_camera)
         return camera, points
 
@@ -266,21 +281,17 @@ class _NormalEquations:
         return U - full[np.ix_(self.free.index, self.free.index)], VB
 
 
+def _runs(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The start of each run of equal `values` (sorted) and its value."""
+    starts = np.flatnonzero(np.r_[True, values[1:] != values[:-1]]) if len(values) else np.zeros(0, np.int64)
+    return starts, values[starts]
+
+
 def _skew(v: np.ndarray) -> np.ndarray:
     """(k, 3) -> (k, 3, 3) cross-product matrices [v]x."""
     S = np.zeros(v.shape[:-1] + (3, 3))
     S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
     return S - np.swapaxes(S, -1, -2)
-
-
-def _sum_by(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """Sum the (k, ...) `values` into n groups by `index` (k,) (sorted, then reduceat)."""
-    out = np.zeros((n,) + values.shape[1:])
-    if len(index):
-        order = np.argsort(index, kind="stable")
-        starts = np.flatnonzero(np.r_[True, np.diff(index[order]) != 0])
-        out[index[order][starts]] = np.add.reduceat(values[order], starts, axis=0)
-    return out
 
 
 def _block_inverse(blocks: np.ndarray) -> np.ndarray:
