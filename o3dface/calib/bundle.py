@@ -11,12 +11,13 @@ as scipy's sparse `least_squares` with finite differences (the same focal length
 1e-4 %), the calibration's three adjustments in 0.8 s where that took 4.5 s. A sighting
 touches the intrinsics, one view's pose and one point, so the normal equations are
 assembled a view at a time, never as a (sightings x all camera parameters) matrix, and
-the Schur complement a run of points at a time, as one matrix product over the band of
-views those points are seen in (a track's views are consecutive): the adjustment over
-all 5,500 tracks of the sample at 9 views (23,600 sightings) in 1.2 s of CPU against
-2.1-2.9 s with the dense assembly, over all 16,300 at 33 views (154,000 sightings) in
-10 s against 23 s with a sum a pair of views at a time, whose Schur complement took
-81 ms a step at 33 views where the bands take 32 (9 views: 4.6 and 5.6 ms).
+the Schur complement a group of points at a time, the points seen by the same views (a
+track's views are consecutive: a few hundred groups at 33 views), each group one matrix
+product: the adjustment over all 5,500 tracks of the sample at 9 views (23,600
+sightings) in 1.2 s of CPU against 2.1-2.9 s with the dense assembly; a step's Schur
+complement over all 6,300 tracks at 9 views (28,400 sightings) in 4.9 ms and over all
+11,600 at 33 views (167,000) in 81 ms, against 8.2 and 207 ms summed a pair of views at
+a time.
 
 Gauge: the reference view's pose is held (R = I, t = 0 in the frame of
 `selfcalib.to_reference_frame`), and the scale by holding the largest translation
@@ -32,7 +33,6 @@ from scipy.spatial.transform import Rotation
 
 from .observations import Observations
 
-SCHUR_CHUNK_BYTES = 1 << 20  # each dense block of a run of points: about a core's cache
 
 
 @dataclass(frozen=True)
@@ -150,36 +150,33 @@ def _free_columns(n_views: int, reference: int, t: np.ndarray, n_intrinsic: int,
 
 
 class _Sightings:
-    """Each view's sightings (`by_view`, for the camera blocks), and for the Schur
-    complement the sightings in runs of points (`by_point`, `chunks`). A point is seen
-    once a view, and a track's views are consecutive in the turn, so the points are
-    ordered by their first and last views: a run's sightings then lie in a narrow band
-    of views. Each chunk: its start and end in `by_point`, its rows (3 a point), its
-    first view and width (q columns a view in the band) and the flat index of each value
-    of its (k, 3, q) blocks in its dense layout."""
+    """The sightings grouped by view (`by_view`, for the camera blocks) and by point
+    (`by_point`: a point's sightings together, in view order), the points of one group
+    seen by the same views (`groups`: each group's start and end in `by_point`, its
+    count of views and the columns of those views' q parameters in the (n x q) layout
+    of the Schur complement). A point is seen once a view; a track's views are mostly
+    consecutive, so a few hundred groups hold every point even at 33 views."""
 
     def __init__(self, obs: Observations, n_views: int, n_points: int, q: int):
         self.n_views, self.n_points = n_views, n_points
         self.view_order = np.lexsort((obs.track, obs.view))
         self.by_view = np.split(self.view_order, np.searchsorted(obs.view[self.view_order], np.arange(1, n_views)))
         self.view_starts, self.views_seen = _runs(obs.view[self.view_order])
-        first, last = np.full(n_points, n_views), np.full(n_points, -1)
-        np.minimum.at(first, obs.track, obs.view)
-        np.maximum.at(last, obs.track, obs.view)
-        self.by_point = np.lexsort((obs.track, last[obs.track], first[obs.track]))
-        view = obs.view[self.by_point]
+        seen = np.zeros((n_points, n_views), bool)
+        seen[obs.track, obs.view] = True
+        patterns, pattern = np.unique(seen, axis=0, return_inverse=True)
+        pattern = pattern.ravel()
+        self.by_point = np.lexsort((obs.view, obs.track, pattern[obs.track]))
         self.point_starts, self.points_seen = _runs(obs.track[self.by_point])
-        rank = np.repeat(np.arange(len(self.point_starts)), np.diff(np.r_[self.point_starts, len(view)]))  # 0, 0, 1, ...
-        per_chunk = max(16, SCHUR_CHUNK_BYTES // (3 * n_views * q * 8))
-        bounds = self.point_starts[::per_chunk]
-        self.chunks = []
-        for a, b in zip(bounds, [*bounds[1:], len(view)]):
-            low, high = view[a:b].min(), view[a:b].max()
-            width = (high - low + 1) * q
-            rows = (3 * (rank[a:b] - rank[a]))[:, None, None] + np.arange(3)[None, :, None]
-            columns = (q * (view[a:b] - low))[:, None, None] + np.arange(q)[None, None, :]
-            self.chunks.append((a, b, 3 * (rank[b - 1] - rank[a] + 1), low * q, width,
-                                (rows * width + columns).ravel()))
+        group_starts, group_patterns = _runs(pattern[obs.track[self.by_point]])
+        track = obs.track[self.by_point]
+        self.groups = []
+        for a, b, views in zip(group_starts, [*group_starts[1:], len(obs.view)], patterns[group_patterns]):
+            views = np.flatnonzero(views)
+            columns = (q * views[:, None] + np.arange(q)).ravel()
+            if views[-1] - views[0] == len(views) - 1:  # consecutive views: a slice of the layout
+                columns = slice(columns[0], columns[-1] + 1)
+            self.groups.append((a, b, len(views), track[a:b:len(views)], columns))
 
     def sum_by_point(self, values: np.ndarray) -> np.ndarray:
         """(n_points, ...) sums of the sightings' (k, ...) `values` by point."""
@@ -232,6 +229,9 @@ class _NormalEquations:
         Jp = dY @ R[obs.view]                              # (k, 2, 3)
         JpT = np.swapaxes(Jp, 1, 2)
         self.B = JpT @ values                              # (k, 3, q): W's block of each sighting, transposed
+        ordered = self.B[sightings.by_point]
+        self.grouped_B = [ordered[a:b].reshape(len(points), views, 3, -1).transpose(0, 2, 1, 3).reshape(len(points), 3, -1)
+                          for a, b, views, points, _ in sightings.groups]  # (G, 3, L q) a group
         self.V = sightings.sum_by_point(JpT @ Jp)
         self.gp = sightings.sum_by_point((JpT @ r[:, :, None])[..., 0])
         self.obs, self.free, self.sightings = obs, free, sightings
@@ -262,23 +262,19 @@ class _NormalEquations:
         return np.sqrt(np.abs(np.diag(covariance)[:self.free.n_intrinsic]))
 
     def _schur(self, U: np.ndarray, V_inv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """U - Σ_points W V⁻¹ Wᵀ, and V⁻¹ Wᵀ per sighting (k, 3, q). A run of points at a
-        time, W and V⁻¹ W are laid out dense (3 rows a point, q columns a view): one
-        matrix product gives every pair of views' block."""
-        VB = V_inv[self.obs.track] @ self.B
+        """U - Σ_points W V⁻¹ Wᵀ, and V⁻¹ Wᵀ per sighting (k, 3, q). The points seen by
+        the same views, G of them over L views, give every pair of those views' blocks
+        in one matrix product of (3G, L q) matrices."""
         n, q = self.columns.shape
-        by_point, per = self.sightings.by_point, 3 * q
-        sorted_vb, sorted_b = VB[by_point].ravel(), self.B[by_point].ravel()
         blocks = np.zeros((n * q, n * q))
-        for a, b, rows, start, width, flat in self.sightings.chunks:
-            dense_vb, dense_b = np.zeros((2, rows * width))
-            dense_vb[flat], dense_b[flat] = sorted_vb[a * per:b * per], sorted_b[a * per:b * per]
-            band = slice(start, start + width)
-            blocks[band, band] += dense_vb.reshape(rows, width).T @ dense_b.reshape(rows, width)
+        for (_, _, views, points, columns), B in zip(self.sightings.groups, self.grouped_B):
+            VB = (V_inv[points] @ B).reshape(-1, views * q)
+            index = (columns, columns) if isinstance(columns, slice) else np.ix_(columns, columns)
+            blocks[index] += VB.T @ B.reshape(-1, views * q)
         full = np.zeros((self.free.n_total, self.free.n_total))
-        index = self.columns.ravel()
-        np.add.at(full, (index[:, None], index[None, :]), blocks)  # the views' intrinsic columns are one
-        return U - full[np.ix_(self.free.index, self.free.index)], VB
+        columns = self.columns.ravel()
+        np.add.at(full, (columns[:, None], columns[None, :]), blocks)  # the views' intrinsic columns are one
+        return U - full[np.ix_(self.free.index, self.free.index)], V_inv[self.obs.track] @ self.B
 
 
 def _runs(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
