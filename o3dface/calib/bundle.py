@@ -197,9 +197,9 @@ class _Sightings:
 class _NormalEquations:
     """JᵀJ and Jᵀr split into camera (c) and point (p) parts: U = Jcᵀ Jc (c, c), V = Jpᵀ
     Jp as (m, 3, 3) blocks, gc, gp, and W = Jcᵀ Jp kept as one (3, q) block a sighting
-    (q: the intrinsics and its view's six pose columns). The Schur complement sums, for
-    each pair of views, over the points both see: its cost grows with the sightings and
-    the views' overlap, not with sightings x views."""
+    (q: the intrinsics and its view's six pose columns), also laid out by group of points
+    seen by the same views (`grouped_B`) for the Schur complement, whose cost then grows
+    with the sightings and the views' overlap, not with sightings x views."""
 
     def __init__(self, state: _State, obs: Observations, residual: np.ndarray, free: _Columns,
                  sightings: _Sightings):
