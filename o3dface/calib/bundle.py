@@ -11,13 +11,14 @@ as scipy's sparse `least_squares` with finite differences (the same focal length
 1e-4 %), the calibration's three adjustments in 0.8 s where that took 4.5 s. A sighting
 touches the intrinsics, one view's pose and one point, so the normal equations are
 assembled a view at a time, never as a (sightings x all camera parameters) matrix, and
-the Schur complement a group of points at a time, the points seen by the same views (a
-track's views are consecutive: a few hundred groups at 33 views), each group one matrix
-product: the adjustment over all 5,500 tracks of the sample at 9 views (23,600
+the Schur complement a group of points at a time, the points first and last seen by the
+same views (a track's views are consecutive: a few hundred groups at 33 views), each group
+one matrix product: the adjustment over all 5,500 tracks of the sample at 9 views (23,600
 sightings) in 1.2 s of CPU against 2.1-2.9 s with the dense assembly; a step's Schur
-complement over all 6,300 tracks at 9 views (28,400 sightings) in 4.9 ms and over all
-11,600 at 33 views (167,000) in 81 ms, against 8.2 and 207 ms summed a pair of views at
-a time.
+complement over all 6,300 tracks at 9 views (28,400 sightings) in 4.3 ms and over all
+11,600 at 33 views (167,000) in 45 ms, against 8.2 and 207 ms summed a pair of views at
+a time (grouped by the exact set of views instead, 4,081 groups of the photo-like
+capture's 33 views took 283 ms, the bands 40).
 
 Gauge: the reference view's pose is held (R = I, t = 0 in the frame of
 `selfcalib.to_reference_frame`), and the scale by holding the largest translation
@@ -75,7 +76,7 @@ def bundle_adjust(K, R, t, points, obs: Observations, reference: int, unit_px: f
     free = _free_columns(len(R), reference, t, 3 if params.free_principal_point else 1, params.hold_focal)
     residual = state.residuals(obs)
     cost, damping, steps = float(residual @ residual), 1e-3, 0
-    sightings = _Sightings(obs, len(R), len(points), free.n_intrinsic + 6)
+    sightings = _Sightings(obs, len(R), len(points))
     system = _NormalEquations(state, obs, residual, free, sightings)  # always linearised at `state`
     for steps in range(1, params.max_evaluations + 1):
         trial = state.moved(*system.solve(damping), free)
@@ -151,32 +152,31 @@ def _free_columns(n_views: int, reference: int, t: np.ndarray, n_intrinsic: int,
 
 class _Sightings:
     """The sightings grouped by view (`by_view`, for the camera blocks) and by point
-    (`by_point`: a point's sightings together, in view order), the points of one group
-    seen by the same views (`groups`: each group's start and end in `by_point`, its
-    count of views and the columns of those views' q parameters in the (n x q) layout
-    of the Schur complement). A point is seen once a view; a track's views are mostly
-    consecutive, so a few hundred groups hold every point even at 33 views."""
+    (`by_point`: a point's sightings together), and the points in groups by the first and
+    last views that see them (`groups`: each group's points, its first view and count of
+    views, and each sighting's place in the group's (G points, L views) layout). A point
+    is seen once a view and a track's views are mostly consecutive, so the layout is
+    nearly full and a few hundred groups hold every point even at 33 views."""
 
-    def __init__(self, obs: Observations, n_views: int, n_points: int, q: int):
+    def __init__(self, obs: Observations, n_views: int, n_points: int):
         self.n_views, self.n_points = n_views, n_points
         self.view_order = np.lexsort((obs.track, obs.view))
         self.by_view = np.split(self.view_order, np.searchsorted(obs.view[self.view_order], np.arange(1, n_views)))
         self.view_starts, self.views_seen = _runs(obs.view[self.view_order])
-        seen = np.zeros((n_points, n_views), bool)
-        seen[obs.track, obs.view] = True
-        patterns, pattern = np.unique(seen, axis=0, return_inverse=True)
-        pattern = pattern.ravel()
-        self.by_point = np.lexsort((obs.view, obs.track, pattern[obs.track]))
-        self.point_starts, self.points_seen = _runs(obs.track[self.by_point])
-        group_starts, group_patterns = _runs(pattern[obs.track[self.by_point]])
-        track = obs.track[self.by_point]
+        first, last = np.full(n_points, n_views), np.full(n_points, -1)
+        np.minimum.at(first, obs.track, obs.view)
+        np.maximum.at(last, obs.track, obs.view)
+        self.by_point = np.lexsort((obs.view, obs.track, last[obs.track], first[obs.track]))
+        track, view = obs.track[self.by_point], obs.view[self.by_point]
+        self.point_starts, self.points_seen = _runs(track)
+        band = first[track] * n_views + last[track]
+        group_starts, _ = _runs(band)
         self.groups = []
-        for a, b, views in zip(group_starts, [*group_starts[1:], len(obs.view)], patterns[group_patterns]):
-            views = np.flatnonzero(views)
-            columns = (q * views[:, None] + np.arange(q)).ravel()
-            if views[-1] - views[0] == len(views) - 1:  # consecutive views: a slice of the layout
-                columns = slice(columns[0], columns[-1] + 1)
-            self.groups.append((a, b, len(views), track[a:b:len(views)], columns))
+        for a, b in zip(group_starts, [*group_starts[1:], len(track)]):
+            points, rank = np.unique(track[a:b], return_inverse=True)
+            low = first[points[0]]
+            self.groups.append((self.by_point[a:b], points, rank.ravel(), view[a:b] - low, low,
+                                last[points[0]] - low + 1))
 
     def sum_by_point(self, values: np.ndarray) -> np.ndarray:
         """(n_points, ...) sums of the sightings' (k, ...) `values` by point."""
@@ -198,8 +198,8 @@ class _NormalEquations:
     """JᵀJ and Jᵀr split into camera (c) and point (p) parts: U = Jcᵀ Jc (c, c), V = Jpᵀ
     Jp as (m, 3, 3) blocks, gc, gp, and W = Jcᵀ Jp kept as one (3, q) block a sighting
     (q: the intrinsics and its view's six pose columns), also laid out by group of points
-    seen by the same views (`grouped_B`) for the Schur complement, whose cost then grows
-    with the sightings and the views' overlap, not with sightings x views."""
+    (`grouped_B`, see `_Sightings`) for the Schur complement, whose cost then grows with
+    the sightings and the views' overlap, not with sightings x views."""
 
     def __init__(self, state: _State, obs: Observations, residual: np.ndarray, free: _Columns,
                  sightings: _Sightings):
@@ -229,9 +229,12 @@ class _NormalEquations:
         Jp = dY @ R[obs.view]                              # (k, 2, 3)
         JpT = np.swapaxes(Jp, 1, 2)
         self.B = JpT @ values                              # (k, 3, q): W's block of each sighting, transposed
-        ordered = self.B[sightings.by_point]
-        self.grouped_B = [ordered[a:b].reshape(len(points), views, 3, -1).transpose(0, 2, 1, 3).reshape(len(points), 3, -1)
-                          for a, b, views, points, _ in sightings.groups]  # (G, 3, L q) a group
+        q = self.B.shape[2]
+        self.grouped_B = []  # (G, 3, L q) a group: its points' blocks in its views' columns, zero where unseen
+        for sightings_in, points, rank, offset, _, views in sightings.groups:
+            layout = np.zeros((len(points), 3, views, q))
+            layout[rank, :, offset] = self.B[sightings_in]
+            self.grouped_B.append(layout.reshape(len(points), 3, views * q))
         self.V = sightings.sum_by_point(JpT @ Jp)
         self.gp = sightings.sum_by_point((JpT @ r[:, :, None])[..., 0])
         self.obs, self.free, self.sightings = obs, free, sightings
@@ -267,10 +270,10 @@ class _NormalEquations:
         in one matrix product of (3G, L q) matrices."""
         n, q = self.columns.shape
         blocks = np.zeros((n * q, n * q))
-        for (_, _, views, points, columns), B in zip(self.sightings.groups, self.grouped_B):
+        for (_, points, _, _, low, views), B in zip(self.sightings.groups, self.grouped_B):
             VB = (V_inv[points] @ B).reshape(-1, views * q)
-            index = (columns, columns) if isinstance(columns, slice) else np.ix_(columns, columns)
-            blocks[index] += VB.T @ B.reshape(-1, views * q)
+            band = slice(low * q, (low + views) * q)
+            blocks[band, band] += VB.T @ B.reshape(-1, views * q)
         full = np.zeros((self.free.n_total, self.free.n_total))
         columns = self.columns.ravel()
         np.add.at(full, (columns[:, None], columns[None, :]), blocks)  # the views' intrinsic columns are one
