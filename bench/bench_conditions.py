@@ -85,14 +85,14 @@ def measure_dataset(folder: Path) -> dict:
         clicks = s1_for_photos(photos, folder / "features.json", folder, lambda m: None)
         result = reconstruct(photos, clicks, progress=lambda m: None)
     except Exception as e:  # a failure is a result here
-        return {"status": f"{type(e).__name__}: {e}"[:160], "rms": None, "focal_err_pct": None,
-                "s2": None, "seconds": time.perf_counter() - start, "max_radius_edge": None}
+        return {"status": f"{type(e).__name__}: {e}"[:160], "rms": None, "rms_seen": None, "unseen_share": None,
+                "unseen_fraction": None, "focal_err_pct": None, "s2": None, "seconds": time.perf_counter() - start, "max_radius_edge": None}
     seconds = time.perf_counter() - start
     truth = read_cameras(folder / "cameras.json")
-    rms = camera_aligned_face_rms(result.mesh, result.cameras, truth, read_mesh(folder / "scan.ply"),
-                                  read_landmarks(folder / "landmarks.json"))
+    errors = camera_aligned_face_errors(result.mesh, result.cameras, truth, read_mesh(folder / "scan.ply"),
+                                        read_landmarks(folder / "landmarks.json"))
     focal = float(100 * abs(result.cameras.K[0, 0] / truth.K[0, 0] - 1))
-    return {"status": "ok", "rms": rms, "focal_err_pct": focal, "s2": len(result.s2), "seconds": seconds,
+    return {"status": "ok", **errors, "focal_err_pct": focal, "s2": len(result.s2), "seconds": seconds,
             "max_radius_edge": mesh_quality(result.mesh).max_radius_edge_ratio}
 
 
@@ -100,6 +100,16 @@ def camera_aligned_face_rms(model: o3d.geometry.TriangleMesh, estimated: Cameras
                             scan: o3d.geometry.TriangleMesh, landmarks, samples: int = 200_000) -> float:
     """Face-region RMS, scan to model, normalised, after a similarity that maps the
     estimated camera centres onto the true ones (no ICP: the calibration's error counts)."""
+    return camera_aligned_face_errors(model, estimated, truth, scan, landmarks, samples)["rms"]
+
+
+def camera_aligned_face_errors(model: o3d.geometry.TriangleMesh, estimated: Cameras, truth: Cameras,
+                               scan: o3d.geometry.TriangleMesh, landmarks, samples: int = 200_000) -> dict:
+    """`camera_aligned_face_rms` ("rms"), the RMS over the scan's face samples that two
+    true views or more see ("rms_seen": what the photographs show) and the share of the
+    squared error on the samples fewer see ("unseen_share": inside parted lips, behind
+    the nose's wings), and the share of the samples they are ("unseen_fraction"). A sample is seen from a camera when the ray from its centre first
+    meets the scan there (within 0.1 % of the distance)."""
     views = sorted(set(estimated.views) & set(truth.views))
     similarity = fit_similarity(np.array([estimated.views[v].centre for v in views]),
                                 np.array([truth.views[v].centre for v in views]))
@@ -111,5 +121,16 @@ def camera_aligned_face_rms(model: o3d.geometry.TriangleMesh, estimated: Cameras
     face = P[(np.linalg.norm(P - centre, axis=1) < radius) & (N[:, 2] > 0)]
     aligned = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(similarity.apply(np.asarray(model.vertices))),
                                         model.triangles)
-    distance = mesh_scene(aligned).compute_distance(float_tensor(face)).numpy()
-    return float(np.sqrt(np.mean(distance ** 2)) * norm)
+    squared = (mesh_scene(aligned).compute_distance(float_tensor(face)).numpy() * norm) ** 2
+    scan_scene, seen = mesh_scene(scan), np.zeros(len(face), int)
+    for view in truth.views.values():
+        towards = face - view.centre
+        distance = np.linalg.norm(towards, axis=1)
+        rays = np.hstack([np.broadcast_to(view.centre, face.shape), towards / distance[:, None]])
+        first = scan_scene.cast_rays(float_tensor(rays))["t_hit"].numpy()
+        seen += np.abs(first - distance) <= 1e-3 * distance
+    shown = seen >= 2
+    return {"rms": float(np.sqrt(squared.mean())),
+            "rms_seen": float(np.sqrt(squared[shown].mean())) if shown.any() else None,
+            "unseen_share": float(squared[~shown].sum() / max(squared.sum(), 1e-30)),
+            "unseen_fraction": float(np.mean(~shown))}

@@ -140,7 +140,8 @@ def colmap_focal_error(folder: Path) -> float | None:
 def summarise(rows: list[dict]) -> list[dict]:
     """Per capture: runs, failures (first message), RMS and focal error median and max,
     S2 median, seconds median, pycolmap's focal error median and in how many of the runs
-    it has ours is the larger, the worst radius-edge ratio of the meshes (where measured),
+    it has ours is the larger, the largest RMS over the surface two views see (in the
+    runs that measured it), the worst radius-edge ratio of the meshes (where measured),
     and whether it meets its goal."""
     out = []
     for name, (_, _, (median_goal, max_goal)) in CAPTURES.items():
@@ -153,12 +154,14 @@ def summarise(rows: list[dict]) -> list[dict]:
         colmap = [r["colmap_focal_err_pct"] for r in mine if r["colmap_focal_err_pct"] is not None]
         beside = [r for r in ok if r["colmap_focal_err_pct"] is not None]
         quality = [r["max_radius_edge"] for r in ok if r.get("max_radius_edge") is not None]
+        seen = [r["rms_seen"] for r in ok if r.get("rms_seen") is not None]  # rows measured before it lack it
         stat = lambda values, f: float(f(values)) if len(values) else None
         meets = (len(ok) == len(mine) and float(np.median(rms)) <= median_goal and float(rms.max()) <= max_goal
                  and float(np.median(focal)) <= FOCAL_GOAL_PCT)
         failed = [r for r in mine if r["status"] != "ok"]
         out.append({"capture": name, "runs": len(mine), "failed": len(failed),
                     "rms_median": stat(rms, np.median), "rms_max": stat(rms, np.max),
+                    "rms_seen_max": stat(seen, np.max), "rms_seen_runs": len(seen),
                     "focal_median_pct": stat(focal, np.median), "focal_max_pct": stat(focal, np.max),
                     "colmap_focal_median_pct": stat(colmap, np.median),
                     "worse_than_colmap": f"{sum(r['focal_err_pct'] > r['colmap_focal_err_pct'] for r in beside)}/{len(beside)}",

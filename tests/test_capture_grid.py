@@ -1,15 +1,18 @@
 """A slice of the capture grid (`bench/bench_grid.py`) end to end: captures away from the
 standard one reconstruct, every clicked label among the S1 points, the model close to the
 scan. Small images (768x768) and the coarse generic head keep it quick; the bounds are
-the grid's goals for the harder captures, with room for the smaller images."""
+the grid's goals for the harder captures, with room for the smaller images. Also the
+grid's split of the error between the surface the views see and the surface they do not."""
 import numpy as np
+import open3d as o3d
 import pytest
 
-from bench.bench_conditions import camera_aligned_face_rms
+from bench.bench_conditions import camera_aligned_face_errors, camera_aligned_face_rms
 from o3dface.capture.conditions import conditions_from
-from o3dface.capture.synth import SynthParams, load_subject, make_dataset
+from o3dface.capture.synth import SynthParams, dataset_cameras, load_subject, make_dataset
 from o3dface.io import read_cameras, read_features, read_landmarks, read_mesh
 from o3dface.pipeline import ReconstructParams, reconstruct
+from o3dface.raycasting import float_tensor, mesh_scene
 from o3dface.texture import TextureParams
 from o3dface.transforms import fit_similarity
 
@@ -53,3 +56,37 @@ def test_the_model_lies_on_the_scan_and_the_focal_length_is_found(run):
     rms = camera_aligned_face_rms(result.mesh, result.cameras, truth, read_mesh(folder / "scan.ply"),
                                   read_landmarks(folder / "landmarks.json"), samples=50_000)
     assert rms < 0.02
+
+
+@pytest.fixture(scope="module")
+def parted_lips():
+    """ict:118, whose lips part (its scan holds surface inside the mouth), and its true cameras."""
+    subject = load_subject("ict:118")
+    return subject, dataset_cameras(subject.landmarks, subject.scan, SynthParams(views=9, yaw_deg=40.0, size=(512, 512)))
+
+
+def _moved(mesh, where, distance):
+    """A copy of `mesh` whose vertices `where` moved `distance` along their normals."""
+    out = o3d.geometry.TriangleMesh(mesh)
+    out.compute_vertex_normals()
+    vertices = np.asarray(out.vertices) + distance * where[:, None] * np.asarray(out.vertex_normals)
+    out.vertices = o3d.utility.Vector3dVector(vertices)
+    return out
+
+
+def test_the_error_on_surface_no_two_views_see_is_told_apart(parted_lips):
+    subject, cameras = parted_lips
+    scan, step = subject.scan, 0.01 * subject.landmarks.head_height
+    scan.compute_vertex_normals()
+    V, N = np.asarray(scan.vertices), np.asarray(scan.vertex_normals)
+    # pockets: vertices whose normal meets the scan again within 1 cm (inside the lips, the nostrils)
+    hits = mesh_scene(scan).cast_rays(float_tensor(np.hstack([V + 1e-3 * N, N])))["t_hit"].numpy()
+    pocket = (hits < 1.0).astype(float)
+    hidden = camera_aligned_face_errors(_moved(scan, pocket, -step), cameras, cameras, scan, subject.landmarks,
+                                        samples=60_000)
+    assert hidden["unseen_fraction"] < 0.1  # the pockets are a small part of the face...
+    assert hidden["unseen_share"] > 0.5  # ...that holds most of the error
+    everywhere = camera_aligned_face_errors(_moved(scan, np.ones(len(V)), step), cameras, cameras, scan,
+                                            subject.landmarks, samples=60_000)
+    assert everywhere["unseen_share"] == pytest.approx(everywhere["unseen_fraction"], abs=0.03)
+    assert everywhere["rms_seen"] == pytest.approx(everywhere["rms"], rel=0.05)
