@@ -35,7 +35,6 @@ from scipy.spatial.transform import Rotation
 from .observations import Observations
 
 
-
 @dataclass(frozen=True)
 class BundleParams:
     """free_principal_point: estimate it (else held at the image centre, the a priori

@@ -23,6 +23,7 @@ and scaled with max(w, h) / 1024 (`scale`).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from typing import Iterable
 
 import cv2
@@ -169,20 +170,7 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
         new = np.full((len(corners), n, 2), np.nan)
         new[:, view] = corners
         seeded.append(len(corners))
-
-        def follow(direction: int) -> list[tuple]:
-            """Track the new corners from `view` to one end of the turn, step by step; each
-            direction fills its own views' columns of `new`."""
-            record, alive, a = [], np.arange(len(corners)), view
-            while len(alive) and 0 <= a + direction < n:
-                b = a + direction
-                xy, ok = _step(images[a], images[b], new[alive, a], s1_xy[a], s1_xy[b], masks[b], params, scale)
-                record.append(((a, b), len(alive), int(ok.sum())))
-                new[alive[ok], b] = xy[ok]
-                alive, a = alive[ok], b
-            return record
-
-        for record in in_parallel(follow, (-1, 1)):
+        for record in in_parallel(partial(_follow, images, masks, s1_xy, new, view, params, scale), (-1, 1)):
             for step, count, good in record:
                 steps.append(step)
                 followed.append(count)
@@ -380,6 +368,20 @@ def _relative_response(image: np.ndarray, corners: np.ndarray, params: TrackingP
     col = np.clip(np.rint(corners[:, 0]).astype(int), 0, w - 1)
     row = np.clip(np.rint(corners[:, 1]).astype(int), 0, h - 1)
     return response[row, col] / max(float(response.max()), 1e-12)
+
+
+def _follow(images, masks, s1_xy, new: np.ndarray, view: int, params: TrackingParams, scale: float,
+            direction: int) -> list[tuple]:
+    """Track the corners seeded in `view` (`new[:, view]`) to one end of the turn, step by
+    step, into `new`'s columns on that side: [((a, b), followed, kept)] a step."""
+    record, alive, a = [], np.flatnonzero(np.isfinite(new[:, view, 0])), view
+    while len(alive) and 0 <= a + direction < len(images):
+        b = a + direction
+        xy, ok = _step(images[a], images[b], new[alive, a], s1_xy[a], s1_xy[b], masks[b], params, scale)
+        record.append(((a, b), len(alive), int(ok.sum())))
+        new[alive[ok], b] = xy[ok]
+        alive, a = alive[ok], b
+    return record
 
 
 def _step(image_a, image_b, xa, s1_a, s1_b, mask_b, params: TrackingParams, scale: float):
