@@ -170,3 +170,36 @@ def test_where_self_calibration_finds_no_camera_the_sweep_starts_a_free_focal_ad
     assert calib.report.focal_source == "sweep"
     assert calib.K[0, 0] == pytest.approx(scene.K[0, 0], rel=0.003)
     assert np.isfinite(calib.report.intrinsic_std_px[0])
+
+
+def test_the_schur_complement_by_groups_of_points_equals_the_dense_one():
+    """The reduced camera system summed by groups of points (first and last view alike,
+    zeros where a point skips a view) against U - W V⁻¹ Wᵀ built whole, on tracks with
+    gaps."""
+    from o3dface.calib import bundle
+    scene = make_scene(SceneParams(noise_px=0.3), seed=7)
+    frame = ImageFrame.of(scene.image_size)
+    obs = scene.observations.with_xy(frame.normalise(scene.observations.xy))
+    rng = np.random.default_rng(5)
+    first_of_track = np.r_[True, np.diff(np.sort(obs.track)) != 0]
+    keep = rng.random(len(obs.view)) > 0.25  # a quarter of the sightings gone: gaps in the tracks
+    keep[np.argsort(obs.track, kind="stable")[np.flatnonzero(first_of_track)]] = True
+    obs = obs.select(keep & (np.bincount(obs.track[keep], minlength=obs.n_tracks) >= 2)[obs.track])
+    R, t, points = to_reference_frame(scene.R, scene.t, scene.points, 4)
+    state = bundle._State(np.linalg.inv(frame.matrix) @ scene.K, R, t, points)
+    free = bundle._free_columns(len(R), 4, t, 1, False)
+    sightings = bundle._Sightings(obs, len(R), len(points))
+    system = bundle._NormalEquations(state, obs, state.residuals(obs), free, sightings)
+    gaps = [views for _, group, _, offset, _, views in sightings.groups if len(offset) < len(group) * views]
+    assert gaps, "some points must skip a view between their first and last"
+    V_inv = bundle._block_inverse(system.V + 0.1 * system.V * np.eye(3))
+    S, VB = system._schur(system.U, V_inv)
+    W = np.zeros((free.n_total, 3 * len(points)))
+    for i, (v, p) in enumerate(zip(obs.view, obs.track)):
+        W[system.columns[v], 3 * p:3 * p + 3] += system.B[i].T
+    dense_v_inv = np.zeros((3 * len(points),) * 2)
+    for p in range(len(points)):
+        dense_v_inv[3 * p:3 * p + 3, 3 * p:3 * p + 3] = V_inv[p]
+    W = W[free.index]
+    np.testing.assert_allclose(S, system.U - W @ dense_v_inv @ W.T, rtol=1e-9, atol=1e-9 * np.abs(S).max())
+    np.testing.assert_allclose(VB, V_inv[obs.track] @ system.B)
