@@ -220,6 +220,14 @@ def read_image(path: str | Path) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+
+
+def image_files(folder: str | Path) -> list[Path]:
+    """The photographs in `folder` (by their suffix, any case), sorted by name."""
+    return sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+
+
 def image_folder(folder: str | Path) -> Path:
     """Where a dataset's photographs are: `folder/images` when there is one, else `folder`."""
     folder = Path(folder)

@@ -28,14 +28,13 @@ from .features.points import MatchParams, TrackParams, Tracks, build_tracks
 from .filters.deform import DeformParams, deform
 from .filters.quality import make_mesh
 from .head import load_generic
-from .io import Cameras, Features, View, read_features, read_images
+from .io import IMAGE_SUFFIXES, Cameras, Features, View, image_files, read_features, read_images
 from .labels import BAND_BOUNDARIES, LABELS
 from .landmarks.sanity import check_s1
 from .landmarks.surface import nose_tip_on_points
 from .texture import TextureParams, cylindrical_texture
 from .transforms import Similarity
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 STAGES = ("features", "calibration", "deformation", "texture")
 OUTPUT_NAMES = ("head.obj", "head.mtl", "head_texture.png", "head.ply", "head.glb", "cameras.json",
                 "points_s1.ply", "points_s2.ply", "landmarks.json", "report.json", "report.html")
@@ -161,7 +160,7 @@ def load_images(images) -> dict[str, np.ndarray]:
         folder = Path(images)
         if not folder.is_dir():
             raise InputError(folder, "image folder not found")
-        images = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        images = image_files(folder)
         if not images:
             raise InputError(folder, f"holds no images ({', '.join(IMAGE_SUFFIXES)})")
     photos = read_images(images)

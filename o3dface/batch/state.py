@@ -12,7 +12,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from .. import __version__
-from ..io import jsonable, write_json
+from ..io import image_files, jsonable, write_json
 from .inputs import Subject
 
 RECORD = "batch.json"
@@ -22,10 +22,8 @@ def fingerprint(subject: Subject) -> str:
     """sha256 of the subject's input files (names and contents: the photographs the
     pipeline reads, features.json, scan and landmarks), its parameters and the toolkit's
     version. A file that is missing counts as such, so it changes the fingerprint too."""
-    from ..pipeline import IMAGE_SUFFIXES
     digest = hashlib.sha256(f"o3dface {__version__}\n{json.dumps(asdict(subject.params), sort_keys=True)}\n".encode())
-    images = sorted(p for p in subject.images.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES) \
-        if subject.images.is_dir() else []
+    images = image_files(subject.images) if subject.images.is_dir() else []
     for role, path in [*(("image", p) for p in images), ("features", subject.features),
                        ("scan", subject.scan), ("landmarks", subject.landmarks)]:
         digest.update(f"{role} {path.name if path else '-'} ".encode())
