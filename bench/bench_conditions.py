@@ -22,7 +22,8 @@ import open3d as o3d
 
 from o3dface.capture.conditions import conditions_from
 from o3dface.capture.synth import SynthParams, load_subject, make_dataset
-from o3dface.evaluation.scan import face_region, normalisation
+from o3dface.evaluation.scan import face_cloud, face_region, normalisation
+from o3dface.filters.quality import make_mesh
 from o3dface.filters.quality import measure as mesh_quality
 from o3dface.io import Cameras, read_cameras, read_landmarks, read_mesh
 from o3dface.landmarks.supply import s1_for_photos
@@ -96,31 +97,24 @@ def measure_dataset(folder: Path) -> dict:
             "max_radius_edge": mesh_quality(result.mesh).max_radius_edge_ratio}
 
 
-def camera_aligned_face_rms(model: o3d.geometry.TriangleMesh, estimated: Cameras, truth: Cameras,
-                            scan: o3d.geometry.TriangleMesh, landmarks, samples: int = 200_000) -> float:
-    """Face-region RMS, scan to model, normalised, after a similarity that maps the
-    estimated camera centres onto the true ones (no ICP: the calibration's error counts)."""
-    return camera_aligned_face_errors(model, estimated, truth, scan, landmarks, samples)["rms"]
-
-
 def camera_aligned_face_errors(model: o3d.geometry.TriangleMesh, estimated: Cameras, truth: Cameras,
                                scan: o3d.geometry.TriangleMesh, landmarks, samples: int = 200_000) -> dict:
-    """`camera_aligned_face_rms` ("rms"), the RMS over the scan's face samples that two
-    true views or more see ("rms_seen": what the photographs show) and the share of the
-    squared error on the samples fewer see ("unseen_share": inside parted lips, behind
-    the nose's wings), and the share of the samples they are ("unseen_fraction"). A sample is seen from a camera when the ray from its centre first
-    meets the scan there (within 0.1 % of the distance)."""
+    """Face-region RMS, scan to model, normalised, after a similarity that maps the
+    estimated camera centres onto the true ones (no ICP: the calibration's error counts)
+    ("rms"); the RMS over the scan's face samples that two true views or more see
+    ("rms_seen": what the photographs show), the share of the squared error on the
+    samples fewer see ("unseen_share": inside parted lips, behind the nose's wings) and
+    the share of the samples they are ("unseen_fraction"). A sample is seen from a
+    camera when the ray from its centre first meets the scan there (within 0.1 % of the
+    distance)."""
     views = sorted(set(estimated.views) & set(truth.views))
     similarity = fit_similarity(np.array([estimated.views[v].centre for v in views]),
                                 np.array([truth.views[v].centre for v in views]))
     points = {k: np.asarray(v, float) for k, v in landmarks.points.items()}
     norm = normalisation(scan, points, landmarks.head_height)
     centre, radius = face_region(points, 1.1)
-    cloud = scan.sample_points_uniformly(samples, use_triangle_normal=True)
-    P, N = np.asarray(cloud.points), np.asarray(cloud.normals)
-    face = P[(np.linalg.norm(P - centre, axis=1) < radius) & (N[:, 2] > 0)]
-    aligned = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(similarity.apply(np.asarray(model.vertices))),
-                                        model.triangles)
+    face = np.asarray(face_cloud(scan, centre, radius, samples, seed=0).points)
+    aligned = make_mesh(similarity.apply(np.asarray(model.vertices)), np.asarray(model.triangles))
     squared = (mesh_scene(aligned).compute_distance(float_tensor(face)).numpy() * norm) ** 2
     scan_scene, seen = mesh_scene(scan), np.zeros(len(face), int)
     for view in truth.views.values():

@@ -190,7 +190,7 @@ def test_the_schur_complement_by_groups_of_points_equals_the_dense_one():
     free = bundle._free_columns(len(R), 4, t, 1, False)
     sightings = bundle._Sightings(obs, len(R), len(points))
     system = bundle._NormalEquations(state, obs, state.residuals(obs), free, sightings)
-    gaps = [views for _, group, _, offset, _, views in sightings.groups if len(offset) < len(group) * views]
+    gaps = [group for group in sightings.groups if len(group.offset) < len(group.points) * group.views]
     assert gaps, "some points must skip a view between their first and last"
     V_inv = bundle._block_inverse(system.V + 0.1 * system.V * np.eye(3))
     S, VB = system._schur(system.U, V_inv)

@@ -7,7 +7,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from bench.bench_conditions import camera_aligned_face_errors, camera_aligned_face_rms
+from bench.bench_conditions import camera_aligned_face_errors
 from o3dface.capture.conditions import conditions_from
 from o3dface.capture.synth import SynthParams, dataset_cameras, load_subject, make_dataset
 from o3dface.io import read_cameras, read_features, read_landmarks, read_mesh
@@ -53,8 +53,8 @@ def test_the_model_lies_on_the_scan_and_the_focal_length_is_found(run):
     folder, result = run
     truth = read_cameras(folder / "cameras.json")
     assert abs(result.cameras.K[0, 0] / truth.K[0, 0] - 1) < 0.01
-    rms = camera_aligned_face_rms(result.mesh, result.cameras, truth, read_mesh(folder / "scan.ply"),
-                                  read_landmarks(folder / "landmarks.json"), samples=50_000)
+    rms = camera_aligned_face_errors(result.mesh, result.cameras, truth, read_mesh(folder / "scan.ply"),
+                                     read_landmarks(folder / "landmarks.json"), samples=50_000)["rms"]
     assert rms < 0.02
 
 

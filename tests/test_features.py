@@ -13,7 +13,8 @@ from o3dface.evaluation.scan import face_cloud, face_region
 from o3dface.features.points import (ClickParams, TrackParams, Tracks, build_tracks, match_patch, match_points,
                                      refine_clicks)
 from o3dface.features.tracking import TrackingReport, fundamental_magsac, track_points
-from o3dface.io import Features, read_cameras, read_features, read_image, read_landmarks, read_mesh
+from o3dface.io import (Features, image_files, read_cameras, read_features, read_image, read_images,
+                        read_landmarks, read_mesh)
 
 
 def _load(folder):
@@ -231,14 +232,13 @@ def test_sensor_noise_under_jpeg_keeps_most_of_the_clean_capture_s_tracks(tmp_pa
         folder = tmp_path / name
         make_dataset(subject, folder, SynthParams(views=5, yaw_deg=30, noise_px=0.5, size=(768, 768), seed=2,
                                                   capture=capture))
-        images = {p.name: read_image(p) for p in sorted((folder / "images").iterdir())}
+        images = read_images(image_files(folder / "images"))
         tracks = build_tracks(images, read_features(folder / "features.json"))
         s2 = np.array([label is None for label in tracks.labels])
         counts[name] = s2.sum()
         _, errors = _triangulate(tracks, read_cameras(folder / "cameras.json"))
         assert np.median(errors[s2[tracks.track]]) < 1.0
     assert counts["noisy"] >= 0.5 * counts["clean"]  # measured: 0.58; without the smoothing 0.27
-
 
 
 def test_s2_tracks_cover_the_face_more_closely_at_2048_than_at_1024(tmp_path):
@@ -252,7 +252,7 @@ def test_s2_tracks_cover_the_face_more_closely_at_2048_than_at_1024(tmp_path):
         folder = tmp_path / str(size)
         make_dataset(subject, folder, SynthParams(views=5, yaw_deg=30, noise_px=0.5, size=(size, size), seed=0,
                                                   capture=capture))
-        images = {p.name: read_image(p) for p in sorted((folder / "images").iterdir())}
+        images = read_images(image_files(folder / "images"))
         cameras, landmarks = read_cameras(folder / "cameras.json"), read_landmarks(folder / "landmarks.json")
         tracks = build_tracks(images, read_features(folder / "features.json"))
         points, _ = _triangulate(tracks, cameras)
@@ -261,4 +261,3 @@ def test_s2_tracks_cover_the_face_more_closely_at_2048_than_at_1024(tmp_path):
         face = np.asarray(face_cloud(read_mesh(folder / "scan.ply"), centre, radius, 50_000, seed=0).points)
         gaps[size] = np.percentile(cKDTree(points).query(face)[0], 95)  # scan units
     assert gaps[2048] < 0.95 * gaps[1024]  # measured 0.83; 1.00 with both held at their 1024² pixels
-

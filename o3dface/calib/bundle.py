@@ -28,6 +28,7 @@ component of the view farthest from it. Coordinates are normalised
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -149,11 +150,22 @@ def _free_columns(n_views: int, reference: int, t: np.ndarray, n_intrinsic: int,
     return _Columns(n_views, n_intrinsic, held)
 
 
+class _Group(NamedTuple):
+    """Points first and last seen by the same views: their sightings (indices), the
+    points, each sighting's point (0..G-1) and view (0..L-1) in the group, the first view
+    and the count of views L."""
+    sightings: np.ndarray
+    points: np.ndarray
+    rank: np.ndarray
+    offset: np.ndarray
+    first: int
+    views: int
+
+
 class _Sightings:
     """The sightings grouped by view (`by_view`, for the camera blocks) and by point
     (`by_point`: a point's sightings together), and the points in groups by the first and
-    last views that see them (`groups`: each group's points, its first view and count of
-    views, and each sighting's place in the group's (G points, L views) layout). A point
+    last views that see them (`groups`, see `_Group`). A point
     is seen once a view and a track's views are mostly consecutive, so the layout is
     nearly full and a few hundred groups hold every point even at 33 views."""
 
@@ -174,8 +186,8 @@ class _Sightings:
         for a, b in zip(group_starts, [*group_starts[1:], len(track)]):
             points, rank = np.unique(track[a:b], return_inverse=True)
             low = first[points[0]]
-            self.groups.append((self.by_point[a:b], points, rank.ravel(), view[a:b] - low, low,
-                                last[points[0]] - low + 1))
+            self.groups.append(_Group(self.by_point[a:b], points, rank.ravel(), view[a:b] - low, int(low),
+                                      int(last[points[0]] - low + 1)))
 
     def sum_by_point(self, values: np.ndarray) -> np.ndarray:
         """(n_points, ...) sums of the sightings' (k, ...) `values` by point."""
@@ -230,10 +242,10 @@ class _NormalEquations:
         self.B = JpT @ values                              # (k, 3, q): W's block of each sighting, transposed
         q = self.B.shape[2]
         self.grouped_B = []  # (G, 3, L q) a group: its points' blocks in its views' columns, zero where unseen
-        for sightings_in, points, rank, offset, _, views in sightings.groups:
-            layout = np.zeros((len(points), 3, views, q))
-            layout[rank, :, offset] = self.B[sightings_in]
-            self.grouped_B.append(layout.reshape(len(points), 3, views * q))
+        for group in sightings.groups:
+            layout = np.zeros((len(group.points), 3, group.views, q))
+            layout[group.rank, :, group.offset] = self.B[group.sightings]
+            self.grouped_B.append(layout.reshape(len(group.points), 3, group.views * q))
         self.V = sightings.sum_by_point(JpT @ Jp)
         self.gp = sightings.sum_by_point((JpT @ r[:, :, None])[..., 0])
         self.obs, self.free, self.sightings = obs, free, sightings
@@ -269,10 +281,11 @@ class _NormalEquations:
         in one matrix product of (3G, L q) matrices."""
         n, q = self.columns.shape
         blocks = np.zeros((n * q, n * q))
-        for (_, points, _, _, low, views), B in zip(self.sightings.groups, self.grouped_B):
-            VB = (V_inv[points] @ B).reshape(-1, views * q)
-            band = slice(low * q, (low + views) * q)
-            blocks[band, band] += VB.T @ B.reshape(-1, views * q)
+        for group, B in zip(self.sightings.groups, self.grouped_B):
+            width = group.views * q
+            VB = (V_inv[group.points] @ B).reshape(-1, width)
+            band = slice(group.first * q, group.first * q + width)
+            blocks[band, band] += VB.T @ B.reshape(-1, width)
         full = np.zeros((self.free.n_total, self.free.n_total))
         columns = self.columns.ravel()
         np.add.at(full, (columns[:, None], columns[None, :]), blocks)  # the views' intrinsic columns are one
