@@ -1,4 +1,5 @@
-"""The reconstruction under each capture condition alone and under the `photo` preset.
+"""The reconstruction under each capture condition alone, under the `photo` preset, and
+under the preset less its expressions (`photo_still`) or less talking (`photo_blinking`).
 
 For every condition, subject and seed: `o3dface synth` (9 views over +-40 degrees,
 1024x1024, 0.5 px click noise) with that condition, then `reconstruct` from the images
@@ -33,7 +34,8 @@ from o3dface.transforms import fit_similarity
 
 TITLE = "Reconstruction under each capture condition (camera-aligned face RMS, focal error)"
 
-CONDITIONS: dict[str, dict] = {
+# name -> (preset, the fields changed from it)
+CONDITIONS: dict[str, tuple[str, dict]] = {name: ("plain", fields) for name, fields in {
     "plain": {},
     "lighting": {"lighting": True},
     "background": {"background": "clutter"},
@@ -47,7 +49,11 @@ CONDITIONS: dict[str, dict] = {
     "imperfect_turn": {"wobble_deg": 1.0, "sway": 0.01, "axis_drift_deg": 2.0},
     "click_outliers": {"click_outliers": 2},
     "shuffled_names": {"shuffle_names": True},
-    "photo": None,  # the preset
+}.items()} | {
+    "photo": ("photo", {}),
+    # the preset less one of its parts: what each costs
+    "photo_still": ("photo", {"expressions": ()}),
+    "photo_blinking": ("photo", {"expressions": ("blink",)}),
 }
 
 
@@ -60,7 +66,8 @@ def run() -> list[dict]:
     for spec in subjects:
         subject = load_subject(spec)
         for name in names:
-            capture = conditions_from("photo") if CONDITIONS[name] is None else conditions_from(**CONDITIONS[name])
+            preset, fields = CONDITIONS[name]
+            capture = conditions_from(preset, **fields)
             for seed in seeds:
                 params = SynthParams(views=9, yaw_deg=40.0, noise_px=0.5, size=(side, side), seed=seed, capture=capture)
                 rows.append({"condition": name, "subject": spec, "seed": seed, **measure(subject, params)})
