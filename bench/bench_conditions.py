@@ -1,5 +1,6 @@
 """The reconstruction under each capture condition alone, under the `photo` preset, and
-under the preset less its expressions (`photo_still`) or less talking (`photo_blinking`).
+under the preset less its expressions (`photo_still`) or less talking (`photo_blinking`),
+and through a barrel lens with its distortion estimated (`distortion_radial`).
 
 For every condition, subject and seed: `o3dface synth` (9 views over +-40 degrees,
 1024x1024, 0.5 px click noise) with that condition, then `reconstruct` from the images
@@ -16,6 +17,7 @@ from __future__ import annotations
 import os
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -28,14 +30,14 @@ from o3dface.filters.quality import make_mesh
 from o3dface.filters.quality import measure as mesh_quality
 from o3dface.io import Cameras, read_cameras, read_landmarks, read_mesh
 from o3dface.landmarks.supply import s1_for_photos
-from o3dface.pipeline import load_images, reconstruct
+from o3dface.pipeline import ReconstructParams, load_images, reconstruct
 from o3dface.raycasting import float_tensor, mesh_scene
 from o3dface.transforms import fit_similarity
 
 TITLE = "Reconstruction under each capture condition (camera-aligned face RMS, focal error)"
 
-# name -> (preset, the fields changed from it)
-CONDITIONS: dict[str, tuple[str, dict]] = {name: ("plain", fields) for name, fields in {
+# name -> (preset, the fields changed from it[, the radial distortion terms reconstruct estimates])
+CONDITIONS: dict[str, tuple] = {name: ("plain", fields) for name, fields in {
     "plain": {},
     "lighting": {"lighting": True},
     "background": {"background": "clutter"},
@@ -54,6 +56,8 @@ CONDITIONS: dict[str, tuple[str, dict]] = {name: ("plain", fields) for name, fie
     # the preset less one of its parts: what each costs
     "photo_still": ("photo", {"expressions": ()}),
     "photo_blinking": ("photo", {"expressions": ("blink",)}),
+    # the barrel lens, reconstructed with its distortion estimated (`--radial 1`)
+    "distortion_radial": ("plain", {"distortion": (-0.05, 0.0)}, 1),
 }
 
 
@@ -66,32 +70,35 @@ def run() -> list[dict]:
     for spec in subjects:
         subject = load_subject(spec)
         for name in names:
-            preset, fields = CONDITIONS[name]
+            preset, fields, *radial = CONDITIONS[name]
             capture = conditions_from(preset, **fields)
             for seed in seeds:
                 params = SynthParams(views=9, yaw_deg=40.0, noise_px=0.5, size=(side, side), seed=seed, capture=capture)
-                rows.append({"condition": name, "subject": spec, "seed": seed, **measure(subject, params)})
+                rows.append({"condition": name, "subject": spec, "seed": seed, **measure(subject, params, *radial)})
                 print(rows[-1], flush=True)
     return rows
 
 
-def measure(subject, params: SynthParams) -> dict:
+def measure(subject, params: SynthParams, radial_terms: int = 0) -> dict:
     """Synthesise, reconstruct and measure one dataset; errors become the row's status."""
     with tempfile.TemporaryDirectory(prefix="o3dface-bench-") as tmp:
         folder = Path(tmp) / "ds"
         make_dataset(subject, folder, params)
-        return measure_dataset(folder)
+        return measure_dataset(folder, radial_terms)
 
 
-def measure_dataset(folder: Path) -> dict:
+def measure_dataset(folder: Path, radial_terms: int = 0) -> dict:
     """Reconstruct a synthetic dataset (`o3dface synth`'s folder) as `o3dface reconstruct`
-    does (a label no view's clicks hold is detected: `landmarks.supply`) and measure it
-    against its ground truth; a run that raises gives its error as the row's status."""
+    does (a label no view's clicks hold is detected: `landmarks.supply`; `radial_terms`
+    as `--radial`) and measure it against its ground truth; a run that raises gives its
+    error as the row's status."""
     start = time.perf_counter()
     try:
         photos = load_images(folder / "images")
         clicks = s1_for_photos(photos, folder / "features.json", folder, lambda m: None)
-        result = reconstruct(photos, clicks, progress=lambda m: None)
+        defaults = ReconstructParams()
+        params = replace(defaults, calibration=replace(defaults.calibration, radial_terms=radial_terms))
+        result = reconstruct(photos, clicks, params=params, progress=lambda m: None)
     except Exception as e:  # a failure is a result here
         return {"status": f"{type(e).__name__}: {e}"[:160], "rms": None, "rms_seen": None, "unseen_share": None,
                 "unseen_fraction": None, "focal_err_pct": None, "s2": None, "seconds": time.perf_counter() - start, "max_radius_edge": None}

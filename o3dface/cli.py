@@ -124,6 +124,9 @@ def add_focal_options(p) -> None:
     known.add_argument("--fov", type=float, metavar="DEG", help="the horizontal field of view, known (held)")
     g.add_argument("--sweep", action="store_true", help="where self-calibration finds no camera, sweep the field "
                                                          "of view, scored by the bundle adjustment (less reliable)")
+    p.add_argument_group("lens", "default: a pinhole camera").add_argument(
+        "--radial", type=int, choices=(1, 2), default=0, metavar="N",
+        help="estimate the lens's radial distortion: 1 (k1) or 2 (k1, k2: for wide fields of view)")
 
 
 def calibration_params(args, calibration):
@@ -133,7 +136,8 @@ def calibration_params(args, calibration):
         raise InputError("--focal", f"must be a positive number of pixels, got {args.focal:g}")
     if args.fov is not None and not 5 <= args.fov <= 150:
         raise InputError("--fov", f"must be between 5 and 150 degrees, got {args.fov:g}")
-    return replace(calibration, focal_px=args.focal, fov_deg=args.fov, focal_sweep=args.sweep)
+    return replace(calibration, focal_px=args.focal, fov_deg=args.fov, focal_sweep=args.sweep,
+                   radial_terms=args.radial)
 
 
 def run_reconstruct(args) -> int:
@@ -189,7 +193,8 @@ def run_calibrate(args) -> int:
     from .features.points import build_tracks
     from .io import jsonable, read_features, refuse_overwrite, write_cameras, write_point_cloud
     from .io import image_folder
-    from .pipeline import ReconstructParams, calibrate_tracks, calibrated_cameras, calibration_warnings, load_images
+    from .pipeline import (ReconstructParams, calibrate_tracks, calibrated_cameras, calibration_warnings,
+                           describe_distortion, load_images)
     params = ReconstructParams()
     params = replace(params, calibration=calibration_params(args, params.calibration))
     if args.free_principal_point:
@@ -226,7 +231,7 @@ def run_calibrate(args) -> int:
     write_point_cloud(args.out.with_name("points.ply"), points, protect=protect)
     print(f"K f = {cameras.K[0, 0]:.2f} px (from the {calibration.report.focal_source}; std {std[0]:.1f}), "
           f"principal point ({cameras.K[0, 2]:.1f}, {cameras.K[1, 2]:.1f}) (std {std[1]:.1f}, {std[2]:.1f}; nan: held), {len(cameras.views)} views, "
-          f"{len(points)} points, reprojection RMSE {calibration.rmse:.3f} px")
+          f"{len(points)} points, reprojection RMSE {calibration.rmse:.3f} px{describe_distortion(calibration)}")
     print(f"wrote {args.out} and {args.out.with_name('points.ply')}")
     return 0
 

@@ -22,6 +22,7 @@ import open3d as o3d
 
 from .calib.calibrate import Calibration, CalibrationParams, calibrate
 from .calib.labelled import LabelledParams, triangulate_labelled
+from .calib.lens import distort
 from .calib.observations import Observations
 from .errors import DegenerateInputError, InputError
 from .features.points import MatchParams, TrackParams, Tracks, build_tracks
@@ -106,12 +107,15 @@ def reconstruct(images, features, generic: str | None = None, *,
     calibration = run("calibration", (params.calibration,),
                       lambda: calibrate_tracks(tracks, _size(photos), params.calibration),
                       lambda c: f"K f={c.K[0, 0]:.1f} px (from the {c.report.focal_source}), RMSE {c.rmse:.2f} px, "
-                                f"{c.report.n_points} points")
+                                f"{c.report.n_points} points" + describe_distortion(c))
     warnings = calibration_warnings(calibration)
     for warning in warnings:
         say(f"warning: {warning}")
+    tracks = replace(tracks, xy=calibration.undistort(tracks.xy))  # where the pinhole K sees them
     cameras = calibrated_cameras(calibration, tracks.views, _size(photos))
     s1, s2, sightings = _points(calibration, tracks, _size(photos), params)
+    if calibration.distortion is not None:  # the sightings as the photographs hold them
+        sightings = sightings.with_xy(distort(sightings.xy, calibration.K, calibration.distortion))
     s1, placed = _detected_on_surface(s1, s2, cameras, clicks)
     deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px, params.min_s2_angle_deg,
                                    params.labelled),
@@ -122,13 +126,22 @@ def reconstruct(images, features, generic: str | None = None, *,
                                    lambda: _texture(mesh, cameras, photos, deform_report.head_frame, params.texture),
                                    lambda t: f"{t[1].views_used} views, {t[1].texels_covered} texels seen")
     report = {"stages": run.timings, "s1_source": clicks.source or "clicks", "features": tracks.report,
-              "calibration": calibration.report, "calibration_rmse_px": calibration.rmse, "warnings": warnings,
+              "calibration": calibration.report, "calibration_rmse_px": calibration.rmse,
+              "lens_distortion": calibration.distortion, "warnings": warnings,
               "s1_points": len(s1), "s1_on_surface": placed,
               "s2_points": len(s2),
               "deformation": deform_report.summary(), "texture": texture_report}
     landmarks = {k: vertices[i] for k, i in deform_report.labels.items()}
     return Result(_textured_mesh(textured), cameras, s1, s2, landmarks, deform_report.head_frame, report,
                   sightings, photos)
+
+
+def describe_distortion(c: Calibration) -> str:
+    """The lens for the console: ', radial distortion k1 ... (±std)', or '' for a pinhole."""
+    if c.distortion is None:
+        return ""
+    (k1, k2), (s1, s2) = c.distortion, c.report.distortion_std
+    return f", radial distortion k1 {k1:+.4f} (±{s1:.4f})" + (f", k2 {k2:+.4f} (±{s2:.4f})" if k2 or s2 else "")
 
 
 def calibrate_tracks(tracks: Tracks, size: tuple[int, int], params: CalibrationParams) -> Calibration:
@@ -203,6 +216,8 @@ def calibrated_cameras(calibration, views: list[str], size) -> Cameras:
         source, f"focal length given ({source})")
     extra = {"method": f"{method} + bundle adjustment", "focal_source": source,
              "reprojection_rmse_px": float(calibration.rmse)}
+    if calibration.distortion is not None:
+        extra["distortion"] = {"model": "radial", "k": [float(k) for k in calibration.distortion]}
     return Cameras(size, calibration.K, {v: View(calibration.R[i], calibration.t[i]) for i, v in enumerate(views)}, extra)
 
 

@@ -186,8 +186,8 @@ def test_the_schur_complement_by_groups_of_points_equals_the_dense_one():
     keep[np.argsort(obs.track, kind="stable")[np.flatnonzero(first_of_track)]] = True
     obs = obs.select(keep & (np.bincount(obs.track[keep], minlength=obs.n_tracks) >= 2)[obs.track])
     R, t, points = to_reference_frame(scene.R, scene.t, scene.points, 4)
-    state = bundle._State(np.linalg.inv(frame.matrix) @ scene.K, R, t, points)
-    free = bundle._free_columns(len(R), 4, t, 1, False)
+    state = bundle._State(np.linalg.inv(frame.matrix) @ scene.K, R, t, points, np.array([-0.05, 0.01]))
+    free = bundle._free_columns(len(R), 4, t, bundle._Intrinsics(False, 2), False)
     sightings = bundle._Sightings(obs, len(R), len(points))
     system = bundle._NormalEquations(state, obs, state.residuals(obs), free, sightings)
     gaps = [group for group in sightings.groups if len(group.offset) < len(group.points) * group.views]

@@ -27,7 +27,7 @@ component of the view farthest from it. Coordinates are normalised
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -39,12 +39,15 @@ from .observations import Observations
 @dataclass(frozen=True)
 class BundleParams:
     """free_principal_point: estimate it (else held at the image centre, the a priori
-    assumption); hold_focal: keep the focal length as given (known from the user or
+    assumption); radial_terms: 0 (a pinhole), 1 (k1) or 2 (k1, k2) of a radial lens
+    distortion estimated with the rest (OpenCV's model on normalised coordinates,
+    `distortion` holds the start); hold_focal: keep the focal length as given (known from the user or
     chosen by a sweep; its standard deviation is then NaN); max_evaluations: Levenberg-Marquardt steps tried; tolerance: stop
     when a step lowers the cost by less than this fraction. From a self-calibration 13 %
     off (the sample under the photo preset), the cost falls slowly along the focal-depth
     valley: 170 steps took it to 1.2 %, where 50 left it several per cent off."""
     free_principal_point: bool = False
+    radial_terms: int = 0
     hold_focal: bool = False
     max_evaluations: int = 200
     tolerance: float = 1e-10
@@ -54,7 +57,9 @@ class BundleParams:
 class BundleResult:
     """K (3,3), R (n,3,3), t (n,3), points (m,3) (NaN where unknown), normalised units;
     errors (k,) pixels per sighting; rmse pixels; intrinsic_std_px: standard deviation
-    of (f, x0, y0) in pixels from the Gauss-Newton covariance (NaN if held)."""
+    of (f, x0, y0) in pixels from the Gauss-Newton covariance (NaN if held); distortion:
+    (k1, k2) of the radial distortion (zeros for a pinhole) and their standard deviations
+    (NaN where not estimated)."""
     K: np.ndarray
     R: np.ndarray
     t: np.ndarray
@@ -63,17 +68,21 @@ class BundleResult:
     rmse: float
     intrinsic_std_px: np.ndarray
     evaluations: int
+    distortion: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    distortion_std: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
 
 
 def bundle_adjust(K, R, t, points, obs: Observations, reference: int, unit_px: float,
-                  params: BundleParams = BundleParams()) -> BundleResult:
+                  params: BundleParams = BundleParams(), distortion=(0.0, 0.0)) -> BundleResult:
     """Refine a shared K, poses and points against normalised sightings `obs`.
 
     K (3,3) with zero skew and unit aspect; R (n,3,3); t (n,3); points (m,3), NaN rows
-    and their sightings are ignored. Returns the refined calibration."""
+    and their sightings are ignored; distortion (k1, k2): the lens's radial distortion,
+    held unless `params.radial_terms` frees it. Returns the refined calibration."""
     obs = obs.select(np.isfinite(points[obs.track, 0]))
-    state = _State(K.copy(), R.copy(), t.copy(), points.copy())
-    free = _free_columns(len(R), reference, t, 3 if params.free_principal_point else 1, params.hold_focal)
+    state = _State(K.copy(), R.copy(), t.copy(), points.copy(), np.array(distortion, float))
+    free = _free_columns(len(R), reference, t, _Intrinsics(params.free_principal_point, params.radial_terms),
+                         params.hold_focal)
     residual = state.residuals(obs)
     cost, damping, steps = float(residual @ residual), 1e-3, 0
     sightings = _Sightings(obs, len(R), len(points))
@@ -94,14 +103,14 @@ def bundle_adjust(K, R, t, points, obs: Observations, reference: int, unit_px: f
                 break
     errors = np.linalg.norm(residual.reshape(-1, 2), axis=1) * unit_px
     sigma2 = cost / max(len(residual) - len(free.index) - 3 * len(np.unique(obs.track)), 1)
-    std = np.full(3, np.nan)
-    if not params.hold_focal:
-        std[:free.n_intrinsic] = system.intrinsic_std(sigma2) * unit_px
+    std, distortion_std, n = np.full(3, np.nan), np.full(2, np.nan), free.intrinsics
+    intrinsic_std = system.intrinsic_std(sigma2)
+    std[:n.n_matrix], distortion_std[:n.radial_terms] = intrinsic_std[:n.n_matrix] * unit_px, intrinsic_std[n.n_matrix:]
     known = np.zeros(len(points), bool)
     known[obs.track] = True
     out_points = np.where(known[:, None], state.points, np.nan)
     return BundleResult(state.K, state.R, state.t, out_points, errors,
-                        float(np.sqrt(np.mean(errors**2))), std, steps)
+                        float(np.sqrt(np.mean(errors**2))), std, steps, state.k, distortion_std)
 
 
 @dataclass
@@ -110,6 +119,7 @@ class _State:
     R: np.ndarray
     t: np.ndarray
     points: np.ndarray
+    k: np.ndarray  # (k1, k2) radial distortion
 
     def camera(self, obs: Observations) -> np.ndarray:
         """(k, 3) camera coordinates Y = R X + t of every sighting's point."""
@@ -118,36 +128,58 @@ class _State:
     def residuals(self, obs: Observations) -> np.ndarray:
         """(2k,) projection minus sighting, normalised units."""
         Y = self.camera(obs)
-        return (Y[:, :2] / Y[:, 2:] * self.K[0, 0] + self.K[:2, 2] - obs.xy).ravel()
+        uv = Y[:, :2] / Y[:, 2:]
+        return (uv * (self.K[0, 0] * self.bend(uv))[:, None] + self.K[:2, 2] - obs.xy).ravel()
+
+    def bend(self, uv: np.ndarray) -> np.ndarray:
+        """(k,) radial distortion factor 1 + k1 r² + k2 r⁴ at normalised points uv (k, 2)."""
+        r2 = np.einsum("ki,ki->k", uv, uv)
+        return 1 + r2 * (self.k[0] + self.k[1] * r2)
 
     def moved(self, camera_step: np.ndarray, point_step: np.ndarray, free: "_Columns") -> "_State":
         """The state after a step: camera_step over the free camera columns, point_step (m, 3)."""
         full = np.zeros(free.n_total)
         full[free.index] = camera_step
-        K = self.K.copy()
+        K, k, n = self.K.copy(), self.k.copy(), free.intrinsics
         K[0, 0] = K[1, 1] = K[0, 0] + full[0]
-        if free.n_intrinsic == 3:
-            K[:2, 2] += full[1:3]
-        poses = full[free.n_intrinsic:].reshape(-1, 6)
+        K[:2, 2] += full[1:n.n_matrix] if n.n_matrix == 3 else 0.0
+        k[:n.radial_terms] += full[n.n_matrix:n.count]
+        poses = full[n.count:].reshape(-1, 6)
         R = Rotation.from_rotvec(poses[:, :3]).as_matrix() @ self.R
-        return _State(K, R, self.t + poses[:, 3:], self.points + point_step)
+        return _State(K, R, self.t + poses[:, 3:], self.points + point_step, k)
+
+
+class _Intrinsics(NamedTuple):
+    """The shared camera columns: f, then x0, y0 when the principal point is free, then
+    the radial terms."""
+    principal_point: bool
+    radial_terms: int
+
+    @property
+    def n_matrix(self) -> int:
+        return 3 if self.principal_point else 1
+
+    @property
+    def count(self) -> int:
+        return self.n_matrix + self.radial_terms
 
 
 class _Columns:
-    """The camera parameters [f (, x0, y0)] [dω, dt per view]: which are free (the
+    """The camera parameters [intrinsics] [dω, dt per view]: which are free (the
     reference pose and the scale component are held)."""
 
-    def __init__(self, n_views: int, n_intrinsic: int, held: np.ndarray):
-        self.n_intrinsic, self.n_total = n_intrinsic, n_intrinsic + 6 * n_views
+    def __init__(self, n_views: int, intrinsics: _Intrinsics, held: np.ndarray):
+        self.intrinsics, self.n_intrinsic = intrinsics, intrinsics.count
+        self.n_total = self.n_intrinsic + 6 * n_views
         self.index = np.setdiff1d(np.arange(self.n_total), held)
 
 
-def _free_columns(n_views: int, reference: int, t: np.ndarray, n_intrinsic: int, hold_focal: bool) -> _Columns:
+def _free_columns(n_views: int, reference: int, t: np.ndarray, intrinsics: _Intrinsics, hold_focal: bool) -> _Columns:
     scale_view = int(np.argmax(np.abs(t).max(axis=1)))
-    start = n_intrinsic + 6 * np.arange(n_views)
+    start = intrinsics.count + 6 * np.arange(n_views)
     held = np.concatenate([[0] if hold_focal else [], start[reference] + np.arange(6),
                            [start[scale_view] + 3 + int(np.argmax(np.abs(t[scale_view])))]]).astype(int)
-    return _Columns(n_views, n_intrinsic, held)
+    return _Columns(n_views, intrinsics, held)
 
 
 class _Group(NamedTuple):
@@ -218,13 +250,19 @@ class _NormalEquations:
         f, z = state.K[0, 0], Y[:, 2]
         k = len(z)
         uv = Y[:, :2] / z[:, None]
-        dY = np.zeros((k, 2, 3))                           # ∂p/∂Y = f / z [[1, 0, -u], [0, 1, -v]]
-        dY[:, 0, 0] = dY[:, 1, 1] = f / z
-        dY[:, :, 2] = -f * uv / z[:, None]
+        dY = np.zeros((k, 2, 3))                           # ∂uv/∂Y = 1 / z [[1, 0, -u], [0, 1, -v]]
+        dY[:, 0, 0] = dY[:, 1, 1] = 1 / z
+        dY[:, :, 2] = -uv / z[:, None]
+        bend, r2 = state.bend(uv), np.einsum("ki,ki->k", uv, uv)
+        # ∂p/∂uv = f (bend I + 2 (k1 + 2 k2 r²) uv uvᵀ); a pinhole: f I
+        slope = 2 * (state.k[0] + 2 * state.k[1] * r2)
+        dY = f * (bend[:, None, None] * dY + (slope[:, None] * uv)[:, :, None] * np.einsum("ki,kij->kj", uv, dY)[:, None, :])
         RX = np.einsum("kij,kj->ki", R[obs.view], state.points[obs.track])
-        intrinsic = [uv[:, :, None]]                       # ∂p/∂f
-        if free.n_intrinsic == 3:
+        intrinsic = [(bend[:, None] * uv)[:, :, None]]     # ∂p/∂f
+        if free.intrinsics.principal_point:
             intrinsic.append(np.broadcast_to(np.eye(2), (k, 2, 2)))  # ∂p/∂(x0, y0)
+        for power in range(1, free.intrinsics.radial_terms + 1):  # ∂p/∂k1 = f r² uv, ∂p/∂k2 = f r⁴ uv
+            intrinsic.append((f * r2 ** power)[:, None, None] * uv[:, :, None])
         pose = np.concatenate([-dY @ _skew(RX), dY], axis=2)  # ∂p/∂(dω, dt): ∂Y/∂dω = -[R X]x
         values = np.concatenate([*intrinsic, pose], axis=2)  # (k, 2, q)
         # each view's q columns among all camera parameters (the intrinsics are shared)
@@ -267,13 +305,18 @@ class _NormalEquations:
         return camera, points
 
     def intrinsic_std(self, sigma2: float) -> np.ndarray:
-        """Standard deviations of the intrinsic parameters: the Gauss-Newton covariance
-        σ² (JᵀJ)⁻¹ reduced to the cameras by the Schur complement of the point blocks."""
+        """Standard deviations of the intrinsic columns (f, [x0, y0], [k1, k2]; NaN where
+        held): the Gauss-Newton covariance σ² (JᵀJ)⁻¹ reduced to the cameras by the Schur
+        complement of the point blocks."""
+        free = self.free.index[self.free.index < self.free.n_intrinsic]
+        std = np.full(self.free.n_intrinsic, np.nan)
         try:
             covariance = sigma2 * np.linalg.inv(self._schur(self.U, _block_inverse(self.V))[0])
         except np.linalg.LinAlgError:  # a direction the sightings leave free: undetermined
-            return np.full(self.free.n_intrinsic, np.inf)
-        return np.sqrt(np.abs(np.diag(covariance)[:self.free.n_intrinsic]))
+            std[free] = np.inf
+            return std
+        std[free] = np.sqrt(np.abs(np.diag(covariance)[:len(free)]))
+        return std
 
     def _schur(self, U: np.ndarray, V_inv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """U - Σ_points W V⁻¹ Wᵀ, and V⁻¹ Wᵀ per sighting (k, 3, q). The points seen by

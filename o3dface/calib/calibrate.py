@@ -16,6 +16,7 @@ import numpy as np
 
 from ..errors import DegenerateInputError, InputError
 from .bundle import BundleParams, bundle_adjust
+from .lens import undistort
 from .observations import ImageFrame, Observations
 from .projective import ProjectiveParams, reconstruct_projective, reprojection_errors, triangulate_robust
 from .selfcalib import SelfCalibParams, self_calibrate, upgrade_for_focal
@@ -80,7 +81,11 @@ class CalibrationParams:
     it pins the focal length down better than every track did (a smaller Gauss-Newton
     deviation: they added scatter, not information), or its focal length lies more than
     `trim_shift_sigmas` deviations of every track's from it (they pulled it); with pure
-    noise neither happens and every track stays. Not when the focal length is held."""
+    noise neither happens and every track stays. Not when the focal length is held.
+    radial_terms: 1 (k1) or 2 (k1, k2) estimates a radial lens distortion (0: a pinhole
+    camera): the pinhole calibration first, then one bundle adjustment over its inliers
+    with the distortion free, then the whole calibration again on the sightings taken
+    back through that distortion (`_with_radial_distortion`)."""
     projective: ProjectiveParams = ProjectiveParams()
     selfcalib: SelfCalibParams = SelfCalibParams()
     bundle: BundleParams = BundleParams()
@@ -104,6 +109,7 @@ class CalibrationParams:
     trim_fraction: float = 0.5
     trim_rounds: int = 8
     trim_shift_sigmas: float = 3.0
+    radial_terms: int = 0
 
 
 @dataclass(frozen=True)
@@ -127,6 +133,7 @@ class CalibrationReport:
     n_held_out: int = 0
     n_trimmed: int = 0
     timings: dict = field(default_factory=dict)
+    distortion_std: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -143,6 +150,12 @@ class Calibration:
     inliers: np.ndarray
     rmse: float
     report: CalibrationReport
+    distortion: tuple[float, float] | None = None
+
+    def undistort(self, xy: np.ndarray) -> np.ndarray:
+        """(n, 2) pixels of the photographs -> where this calibration's pinhole K sees
+        them (the identity without a distortion)."""
+        return np.asarray(xy, float) if self.distortion is None else undistort(xy, self.K, self.distortion)
 
 
 def calibrate(observations: Observations, image_size: tuple[int, int], *,
@@ -162,18 +175,55 @@ def calibrate(observations: Observations, image_size: tuple[int, int], *,
     suspect = np.zeros(observations.n_tracks, bool) if suspect is None else np.asarray(suspect, bool)
     if suspect.shape != (observations.n_tracks,):
         raise InputError("suspect", f"expected ({observations.n_tracks},) bools, one per track, got {suspect.shape}")
+    if params.radial_terms not in (0, 1, 2):
+        raise InputError("radial_terms", f"0, 1 (k1) or 2 (k1, k2), got {params.radial_terms}")
+    if params.radial_terms and params.bundle.free_principal_point:
+        raise InputError("radial_terms", "the distortion is estimated about the image centre: not with a free "
+                                         "principal point")
     try:
-        try:
-            return _calibrate(observations, image_size, params, suspect)
-        except DegenerateInputError:
-            if not suspect.any():
-                raise
-            return _calibrate(observations, image_size, params, np.zeros_like(suspect))  # all tracks, as a start
+        if params.radial_terms:
+            return _with_radial_distortion(observations, image_size, params, suspect)
+        return _pinhole(observations, image_size, params, suspect)
     except np.linalg.LinAlgError as error:
         raise DegenerateInputError("observations", f"a singular system in the calibration ({error}): the "
                                    "views do not determine the cameras (too few points shared between "
                                    "views, too little rotation, or views that are not one turning head)"
                                    ) from None
+
+
+def _pinhole(observations: Observations, image_size, params: CalibrationParams, suspect: np.ndarray) -> Calibration:
+    """The calibration of a pinhole camera; with every track when the trusted ones alone fail."""
+    try:
+        return _calibrate(observations, image_size, params, suspect)
+    except DegenerateInputError:
+        if not suspect.any():
+            raise
+        return _calibrate(observations, image_size, params, np.zeros_like(suspect))  # all tracks, as a start
+
+
+def _with_radial_distortion(observations: Observations, image_size, params: CalibrationParams,
+                            suspect: np.ndarray) -> Calibration:
+    """A pinhole calibration, then a bundle adjustment from it over its inliers (the
+    trusted tracks') with the distortion free, then the pinhole calibration again on the
+    sightings undistorted by what that found. Its K differs a little from the one the
+    distortion was found with; the centre held, the distortion is the same with
+    k1 (f/f')², k2 (f/f')⁴ for the new focal length f'."""
+    pinhole = replace(params, radial_terms=0)
+    first = _pinhole(observations, image_size, pinhole, suspect)
+    frame = ImageFrame.of(image_size)
+    trusted = first.inliers & ~suspect[observations.track] if first.report.n_held_out else first.inliers
+    normalised = observations.with_xy(frame.normalise(observations.xy)).select(trusted)
+    lens = bundle_adjust(np.linalg.inv(frame.matrix) @ first.K, first.R, first.t, first.points, normalised,
+                         first.report.reference_pair[0], frame.scale,
+                         replace(params.bundle, radial_terms=params.radial_terms,
+                                 hold_focal=params.focal_px is not None or params.fov_deg is not None))
+    K = frame.matrix @ lens.K
+    second = _pinhole(observations.with_xy(undistort(observations.xy, K, lens.distortion)), image_size, pinhole,
+                      suspect)
+    scale = (K[0, 0] / second.K[0, 0]) ** np.array([2, 4])
+    std = tuple(float(v) for v in np.nan_to_num(lens.distortion_std, nan=0.0) * scale)
+    return replace(second, distortion=tuple(float(v) for v in lens.distortion * scale),
+                   report=replace(second.report, distortion_std=std))
 
 
 def _calibrate(observations: Observations, image_size, params: CalibrationParams, suspect: np.ndarray) -> Calibration:
