@@ -3,9 +3,10 @@ self-calibration, Section 2 of the paper, our reading): refine the focal length
 (and, if asked, the principal point), every pose and every point by minimising the
 reprojection error.
 
-Levenberg-Marquardt with the analytic Jacobian of the pinhole projection, solved by
+Levenberg-Marquardt with the analytic Jacobian of the pinhole projection (through a
+radial lens distortion k1, k2 when asked: `radial_terms`), solved by
 the Schur complement of the points' 3x3 blocks (the reduced system has one row per
-camera parameter: at most 3 + 6 x views), poses updated on the rotation manifold
+camera parameter: at most 5 + 6 x views), poses updated on the rotation manifold
 (R <- exp([dω]x) R). Measured on the sample (1,500 tracks, 9 views): the same minimum
 as scipy's sparse `least_squares` with finite differences (the same focal length to
 1e-4 %), the calibration's three adjustments in 0.8 s where that took 4.5 s. A sighting
