@@ -116,14 +116,15 @@ def add_reconstruct(commands) -> None:
     p.set_defaults(run=run_reconstruct)
 
 
-def add_focal_options(p) -> None:
-    """Where the focal length comes from when the views may not pin it down."""
+def add_focal_options(p, sweep: bool = True) -> None:
+    """Where the focal length comes from when the views may not pin it down, and the lens."""
     g = p.add_argument_group("focal length", "default: self-calibration")
     known = g.add_mutually_exclusive_group()
     known.add_argument("--focal", type=float, metavar="PX", help="the focal length in pixels, known (held)")
     known.add_argument("--fov", type=float, metavar="DEG", help="the horizontal field of view, known (held)")
-    g.add_argument("--sweep", action="store_true", help="where self-calibration finds no camera, sweep the field "
-                                                         "of view, scored by the bundle adjustment (less reliable)")
+    if sweep:
+        g.add_argument("--sweep", action="store_true", help="where self-calibration finds no camera, sweep the "
+                                                             "field of view, scored by the bundle adjustment (less reliable)")
     p.add_argument_group("lens", "default: a pinhole camera").add_argument(
         "--radial", type=int, choices=(1, 2), default=0, metavar="N",
         help="estimate the lens's radial distortion: 1 (k1) or 2 (k1, k2: for wide fields of view)")
@@ -426,6 +427,7 @@ def add_batch(commands) -> None:
     p.add_argument("--generic", default="dense", help="generic head of subjects that name none (default: dense)")
     p.add_argument("--texture-size", type=int, default=1024, help="texture texels a side (default: 1024)")
     p.add_argument("--snapshot-size", type=int, default=480, help="snapshot pixels a side (default: 480)")
+    add_focal_options(p, sweep=False)  # for the subjects that give none
     p.set_defaults(run=run_batch)
 
 
@@ -435,7 +437,8 @@ def run_batch(args) -> int:
                          threads_per_worker=args.threads_per_worker or 1, memory_limit=args.memory_limit)
     if args.scheduler and args.threads_per_worker is not None:
         raise InputError("--scheduler", "a running scheduler has its own workers: give no --threads-per-worker with it")
-    defaults = SubjectParams(generic=args.generic, texture_size=args.texture_size, snapshot_size=args.snapshot_size)
+    defaults = SubjectParams(generic=args.generic, texture_size=args.texture_size, snapshot_size=args.snapshot_size,
+                             focal_px=args.focal, fov_deg=args.fov, radial_terms=args.radial)
     result = run(args.input, args.out, params, defaults, progress=say)
     for path in result.written.values():
         print(f"wrote {path}")

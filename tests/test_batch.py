@@ -153,7 +153,10 @@ def test_manifest_errors_name_the_file_and_subject(tmp_path):
              "subject,images,scan\nx,s,scan.ply\n": "give both 'scan' and 'landmarks'",
              "subject,images,texture_size\nx,s,12.5\n": "texture_size: expected an integer",
              "subject,images,texture_size\nx,s,8\n": "texture_size: must be an integer between 16",
-             "subject,images\n../up,s\n": "subject id '../up'"}
+             "subject,images\n../up,s\n": "subject id '../up'",
+             "subject,images,focal_px\nx,s,-3\n": "focal_px: must be a positive number",
+             "subject,images,focal_px,fov_deg\nx,s,1600,50\n": "not both",
+             "subject,images,radial_terms\nx,s,3\n": "radial_terms: must be 0, 1"}
     for text, message in cases.items():
         manifest = tmp_path / "m.csv"
         manifest.write_text(text)
@@ -163,6 +166,11 @@ def test_manifest_errors_name_the_file_and_subject(tmp_path):
     (tmp_path / "m.json").write_text(json.dumps({"subjects": [{"subject": "x", "images": "s", "generic": "coarse"}]}))
     [subject] = read_subjects(tmp_path / "m.json")
     assert subject.params.generic == "coarse" and subject.images == tmp_path / "s"
+    (tmp_path / "lens.json").write_text(json.dumps({"subjects": [{"subject": "x", "images": "s", "focal_px": 1650,
+                                                                  "radial_terms": 1}]}))
+    [subject] = read_subjects(tmp_path / "lens.json")
+    calibration = subject.params.reconstruct_params().calibration  # the camera known, its lens estimated
+    assert (calibration.focal_px, calibration.fov_deg, calibration.radial_terms) == (1650.0, None, 1)
 
 
 def test_bad_batch_arguments_are_one_line_errors(tmp_path, capsys):

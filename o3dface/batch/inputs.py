@@ -28,11 +28,16 @@ class SubjectParams:
     """One subject's settings. generic: the generic head ("coarse", "dense" or a mesh
     path); texture_size: texels per side of the texture; snapshot_size: pixels per side
     of each snapshot; max_point_error_px: S2 points reprojected worse than this (pixels)
-    are left out of the deformation."""
+    are left out of the deformation; focal_px or fov_deg: the camera's focal length in
+    pixels or horizontal field of view when known (held; as `--focal`, `--fov`);
+    radial_terms: the lens's radial distortion terms to estimate (as `--radial`)."""
     generic: str = "dense"
     texture_size: int = 1024
     snapshot_size: int = 480
     max_point_error_px: float = 2.0
+    focal_px: float | None = None
+    fov_deg: float | None = None
+    radial_terms: int = 0
 
     def __post_init__(self):
         if not isinstance(self.generic, str) or not self.generic:
@@ -43,13 +48,23 @@ class SubjectParams:
                 raise InputError(name, f"must be an integer between {low} and {high}, got {value!r}")
         if not isinstance(self.max_point_error_px, (int, float)) or not 0 < self.max_point_error_px < 1e3:
             raise InputError("max_point_error_px", f"must be a positive number of pixels, got {self.max_point_error_px!r}")
+        if self.focal_px is not None and not (isinstance(self.focal_px, (int, float)) and self.focal_px > 0):
+            raise InputError("focal_px", f"must be a positive number of pixels, got {self.focal_px!r}")
+        if self.fov_deg is not None and not (isinstance(self.fov_deg, (int, float)) and 5 <= self.fov_deg <= 150):
+            raise InputError("fov_deg", f"must be between 5 and 150 degrees, got {self.fov_deg!r}")
+        if self.focal_px is not None and self.fov_deg is not None:
+            raise InputError("fov_deg", "give the focal length or the field of view, not both")
+        if self.radial_terms not in (0, 1, 2):
+            raise InputError("radial_terms", f"must be 0, 1 (k1) or 2 (k1, k2), got {self.radial_terms!r}")
 
     def reconstruct_params(self):
         """These settings as the pipeline's ReconstructParams (its defaults elsewhere)."""
         from ..pipeline import ReconstructParams
         base = ReconstructParams()
+        calibration = replace(base.calibration, focal_px=self.focal_px, fov_deg=self.fov_deg,
+                              radial_terms=self.radial_terms)
         return replace(base, generic=self.generic, texture=replace(base.texture, size=self.texture_size),
-                       max_point_error_px=float(self.max_point_error_px))
+                       max_point_error_px=float(self.max_point_error_px), calibration=calibration)
 
     def with_values(self, values: dict, source: str) -> "SubjectParams":
         """A copy with `values` (name -> value or text, as a manifest holds them) set;
@@ -164,7 +179,9 @@ def _check_id(subject_id: str, where) -> None:
 
 
 def _parse(value, kind: str, where: str):
-    """A manifest value (text in a CSV, JSON in a .json) as the parameter's type."""
+    """A manifest value (text in a CSV, JSON in a .json) as the parameter's type (an
+    optional number, "float | None", as a number: empty cells never reach here)."""
+    kind = kind.removesuffix(" | None")
     try:
         if kind == "int" and not isinstance(value, bool):
             number = float(value)
