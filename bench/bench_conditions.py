@@ -1,6 +1,7 @@
 """The reconstruction under each capture condition alone, under the `photo` preset, and
 under the preset less its expressions (`photo_still`) or less talking (`photo_blinking`),
-and through a barrel lens with its distortion estimated (`distortion_radial`).
+with its EXIF focal length (`photo_exif`), and through a barrel lens with its distortion
+estimated (`distortion_radial`).
 
 For every condition, subject and seed: `o3dface synth` (9 views over +-40 degrees,
 1024x1024, 0.5 px click noise) with that condition, then `reconstruct` from the images
@@ -28,7 +29,7 @@ from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.evaluation.scan import face_cloud, face_region, normalisation
 from o3dface.filters.quality import make_mesh
 from o3dface.filters.quality import measure as mesh_quality
-from o3dface.io import Cameras, read_cameras, read_landmarks, read_mesh
+from o3dface.io import Cameras, exif_focal_px, image_files, read_cameras, read_landmarks, read_mesh
 from o3dface.landmarks.supply import s1_for_photos
 from o3dface.pipeline import ReconstructParams, load_images, reconstruct
 from o3dface.raycasting import float_tensor, mesh_scene
@@ -56,6 +57,8 @@ CONDITIONS: dict[str, tuple] = {name: ("plain", fields) for name, fields in {
     # the preset less one of its parts: what each costs
     "photo_still": ("photo", {"expressions": ()}),
     "photo_blinking": ("photo", {"expressions": ("blink",)}),
+    # the preset's JPEG files carrying the camera's focal length in their EXIF (`synth --exif`)
+    "photo_exif": ("photo", {"exif": True}),
     # the barrel lens, reconstructed with its distortion estimated (`--radial 1`)
     "distortion_radial": ("plain", {"distortion": (-0.05, 0.0)}, 1),
 }
@@ -89,15 +92,16 @@ def measure(subject, params: SynthParams, radial_terms: int = 0) -> dict:
 
 def measure_dataset(folder: Path, radial_terms: int = 0) -> dict:
     """Reconstruct a synthetic dataset (`o3dface synth`'s folder) as `o3dface reconstruct`
-    does (a label no view's clicks hold is detected: `landmarks.supply`; `radial_terms`
-    as `--radial`) and measure it against its ground truth; a run that raises gives its
+    does (a label no view's clicks hold is detected: `landmarks.supply`; the EXIF focal
+    length read; `radial_terms` as `--radial`) and measure it against its ground truth; a run that raises gives its
     error as the row's status."""
     start = time.perf_counter()
     try:
         photos = load_images(folder / "images")
         clicks = s1_for_photos(photos, folder / "features.json", folder, lambda m: None)
         defaults = ReconstructParams()
-        params = replace(defaults, calibration=replace(defaults.calibration, radial_terms=radial_terms))
+        params = replace(defaults, calibration=replace(defaults.calibration, radial_terms=radial_terms,
+                                                       fallback_focal_px=exif_focal_px(image_files(folder / "images"))))
         result = reconstruct(photos, clicks, params=params, progress=lambda m: None)
     except Exception as e:  # a failure is a result here
         return {"status": f"{type(e).__name__}: {e}"[:160], "rms": None, "rms_seen": None, "unseen_share": None,

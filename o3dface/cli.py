@@ -158,15 +158,19 @@ def run_reconstruct(args) -> int:
 def _reconstruct(folder: Path, features: Path | None, generic: str, out: Path, resume: bool, params=None) -> dict:
     """Reconstruct from `folder`'s photos and `features` (None: the landmarks are detected;
     a file lacking labels is completed with detected ones; `landmarks.supply`)."""
-    from .io import refuse_overwrite
-    from .io import image_folder
+    from dataclasses import replace
+    from .io import exif_focal_px, image_files, image_folder, refuse_overwrite
     from .landmarks.supply import s1_for_photos
     from .pipeline import ReconstructParams, load_images, reconstruct, write_outputs
     protect = (folder,) if features is None else (folder, features)
     refuse_overwrite(out, protect)
+    params = params or ReconstructParams()
     photos = load_images(image_folder(folder))
+    exif = exif_focal_px(image_files(image_folder(folder)))
+    if exif is not None:  # the photographs are read once, as a dict: their EXIF is read here
+        params = replace(params, calibration=replace(params.calibration, fallback_focal_px=exif))
     clicks = s1_for_photos(photos, features, folder, say)
-    result = reconstruct(photos, clicks, generic, params=params or ReconstructParams(), cache_dir=out / ".stages",
+    result = reconstruct(photos, clicks, generic, params=params, cache_dir=out / ".stages",
                          resume=resume, progress=say)
     return write_outputs(result, out, protect)
 
@@ -192,7 +196,7 @@ def add_calibrate(commands) -> None:
 def run_calibrate(args) -> int:
     from dataclasses import replace
     from .features.points import build_tracks
-    from .io import jsonable, read_features, refuse_overwrite, write_cameras, write_point_cloud
+    from .io import exif_focal_px, image_files, jsonable, read_features, refuse_overwrite, write_cameras, write_point_cloud
     from .io import image_folder
     from .pipeline import (ReconstructParams, calibrate_tracks, calibrated_cameras, calibration_warnings,
                            describe_distortion, load_images)
@@ -208,9 +212,13 @@ def run_calibrate(args) -> int:
     photos = load_images(images)
     size = next(iter(photos.values())).shape[1::-1]
     clicks = read_features(features, image_size=tuple(size), views=list(photos))
+    exif = exif_focal_px(image_files(images))
+    if exif is not None:
+        print(f"the photographs' EXIF gives a focal length of {exif:.1f} px: held if the views refuse to "
+              "self-calibrate", file=sys.stderr)
     tracks = build_tracks(photos, clicks, params.features)
-    calibration = calibrate_tracks(tracks, tuple(size), params.calibration)
-    warnings = calibration_warnings(calibration)
+    calibration = calibrate_tracks(tracks, tuple(size), replace(params.calibration, fallback_focal_px=exif))
+    warnings = calibration_warnings(calibration, exif)
     for warning in warnings:
         print(f"warning: {warning}", file=sys.stderr)
     cameras = calibrated_cameras(calibration, tracks.views, tuple(size))
@@ -328,6 +336,8 @@ def add_capture_options(p) -> None:
     g.add_argument("--axis-drift-deg", type=float, metavar="DEG", help="tilt of the turning axis, first to last view")
     g.add_argument("--click-outliers", type=int, metavar="N", help="N clicks moved 10-30 px off")
     g.add_argument("--shuffle-names", **on, help="camera-style names IMG_NNNN, numbered out of turning order")
+    g.add_argument("--exif", **on, help="JPEG files carry the 35 mm equivalent focal length in their EXIF, to the "
+                                        "millimetre, as cameras write it")
 
 
 def capture_conditions(args):

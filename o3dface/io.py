@@ -13,6 +13,7 @@ import json
 import math
 import os
 import shutil
+import struct
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -234,6 +235,33 @@ def image_folder(folder: str | Path) -> Path:
     return folder / "images" if (folder / "images").is_dir() else folder
 
 
+EXIF_SUFFIXES = (".jpg", ".jpeg", ".tif", ".tiff")
+
+
+def exif_focal_px(paths, tolerance: float = 0.01) -> float | None:
+    """The focal length in pixels that the photographs' EXIF gives (COLMAP's reading,
+    `pycolmap.Bitmap.exif_focal_length`: the 35 mm equivalent over the diagonal, or the
+    focal length in mm with the sensor's size), or None: when the first photograph carries
+    none, or the photographs disagree by more than `tolerance` (a zoom moved between
+    shots, so no one focal length holds)."""
+    files = [Path(p) for p in paths if Path(p).suffix.lower() in EXIF_SUFFIXES]
+    if not files:
+        return None
+    import pycolmap
+
+    def focal(path: Path) -> float | None:
+        bitmap = pycolmap.Bitmap.read(str(path), False)
+        return None if bitmap is None else bitmap.exif_focal_length()
+
+    first = focal(files[0])
+    if first is None:
+        return None
+    rest = [focal(f) for f in files[1:]]
+    if any(f is None or abs(f / first - 1) > tolerance for f in rest):
+        return None
+    return float(np.median([first, *rest]))
+
+
 def read_images(paths) -> dict[str, np.ndarray]:
     """Several images of one camera -> {file name: (h, w, 3) uint8}; all must share one size."""
     images = {Path(p).name: read_image(p) for p in paths}
@@ -249,9 +277,11 @@ def read_images(paths) -> dict[str, np.ndarray]:
     return images
 
 
-def write_image(path: str | Path, image: np.ndarray, protect=(), jpeg_quality: int = 95) -> Path:
+def write_image(path: str | Path, image: np.ndarray, protect=(), jpeg_quality: int = 95,
+                focal_35mm: int | None = None) -> Path:
     """(h, w, 3) RGB (uint8, or float in [0, 1]) -> a PNG/JPEG file (by its suffix;
-    JPEG at `jpeg_quality`, 0-100), atomically."""
+    JPEG at `jpeg_quality`, 0-100), atomically; a JPEG with `focal_35mm` carries that
+    35 mm equivalent focal length (mm) in its EXIF, as cameras write it."""
     image = np.asarray(image)
     if image.dtype != np.uint8:
         image = np.clip(np.rint(image * 255.0), 0, 255).astype(np.uint8)
@@ -263,8 +293,20 @@ def write_image(path: str | Path, image: np.ndarray, protect=(), jpeg_quality: i
         ok, buf = cv2.imencode(suffix, image, options)
         if not ok:
             raise OutputError(f"{path}: cannot encode an image with this extension")
-        tmp.write_bytes(buf.tobytes())
+        data = buf.tobytes()
+        if focal_35mm is not None and suffix in (".jpg", ".jpeg"):
+            data = data[:2] + _exif_segment(focal_35mm) + data[2:]  # APP1 right after the start of image
+        tmp.write_bytes(data)
     return Path(path)
+
+
+def _exif_segment(focal_35mm: int) -> bytes:
+    """A JPEG APP1 segment whose EXIF holds FocalLengthIn35mmFilm (tag 0xA405) alone:
+    a little-endian TIFF header, IFD0 pointing to the Exif IFD, and that one entry."""
+    ifd0 = struct.pack("<H", 1) + struct.pack("<HHII", 0x8769, 4, 1, 26) + struct.pack("<I", 0)
+    exif_ifd = struct.pack("<H", 1) + struct.pack("<HHIHH", 0xA405, 3, 1, int(focal_35mm), 0) + struct.pack("<I", 0)
+    payload = b"Exif\x00\x00" + b"II" + struct.pack("<HI", 42, 8) + ifd0 + exif_ifd
+    return b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload
 
 
 def _truncated_png(path: Path, data: np.ndarray) -> bool:

@@ -29,7 +29,7 @@ from .features.points import MatchParams, TrackParams, Tracks, build_tracks
 from .filters.deform import DeformParams, deform
 from .filters.quality import make_mesh
 from .head import load_generic
-from .io import IMAGE_SUFFIXES, Cameras, Features, View, image_files, read_features, read_images
+from .io import IMAGE_SUFFIXES, Cameras, Features, View, exif_focal_px, image_files, read_features, read_images
 from .labels import BAND_BOUNDARIES, LABELS
 from .landmarks.sanity import check_s1
 from .landmarks.surface import nose_tip_on_points
@@ -92,6 +92,13 @@ def reconstruct(images, features, generic: str | None = None, *,
     if generic is not None:
         params = replace(params, generic=generic)
     photos = load_images(images)
+    exif = params.calibration.fallback_focal_px
+    if exif is None and not isinstance(images, dict):
+        exif = exif_focal_px(image_files(images) if isinstance(images, (str, Path)) else images)
+    if exif is not None:
+        say(f"the photographs' {params.calibration.fallback_source} gives a focal length of {exif:.1f} px: "
+            "held if the views refuse to self-calibrate")
+        params = replace(params, calibration=replace(params.calibration, fallback_focal_px=exif))
     clicks = features if isinstance(features, Features) else read_features(
         features, image_size=_size(photos), views=list(photos))
     _check_labels(clicks, features)
@@ -108,7 +115,7 @@ def reconstruct(images, features, generic: str | None = None, *,
                       lambda: calibrate_tracks(tracks, _size(photos), params.calibration),
                       lambda c: f"K f={c.K[0, 0]:.1f} px (from the {c.report.focal_source}), RMSE {c.rmse:.2f} px, "
                                 f"{c.report.n_points} points" + describe_distortion(c))
-    warnings = calibration_warnings(calibration)
+    warnings = calibration_warnings(calibration, exif)
     for warning in warnings:
         say(f"warning: {warning}")
     tracks = replace(tracks, xy=calibration.undistort(tracks.xy))  # where the pinhole K sees them
@@ -151,18 +158,35 @@ def calibrate_tracks(tracks: Tracks, size: tuple[int, int], params: CalibrationP
     return calibrate(tracks.observations(), size, params=params, suspect=tracks.expression_tracks())
 
 
-def calibration_warnings(calibration: Calibration) -> list[str]:
+def calibration_warnings(calibration: Calibration, exif_focal_px: float | None = None) -> list[str]:
     """What the user should know about a calibration that was accepted. Tracks of the lips
     and jaw held out as not rigid with the rest mean a face that moved between the views
     (talking): the rest then still moves a little with it, and the focal length comes out a
     few per cent off (the photo preset on ict:1-3: 1.8-8 %, against 0.02-0.04 % for the
-    same captures without expressions), a bias its standard deviation does not show."""
-    held = calibration.report.n_held_out
-    if not held:
-        return []
-    return [f"{held} tracks of the lips and jaw moved apart from the rest of the head between the views "
-            "(a talking subject?) and were left out of the calibration; the focal length may still be a few "
-            "per cent off: give it with --focal PX or --fov DEG if it is known"]
+    same captures without expressions), a bias its standard deviation does not show. A
+    self-calibration refused and replaced by the EXIF's focal length says so; one that
+    lands more than EXIF_DISAGREES from the EXIF's is named beside it."""
+    report, warnings = calibration.report, []
+    if report.refusal is not None:
+        how = ("started the bundle adjustment instead, which then pinned it down" if report.focal_source.endswith("adjusted")
+               else "was held instead")
+        warnings.append(f"self-calibration refused ({report.refusal}); the focal length of the photographs' EXIF "
+                        f"{how}: {calibration.K[0, 0]:.1f} px")
+    elif exif_focal_px is not None and report.focal_source == "self-calibration":
+        off = calibration.K[0, 0] / exif_focal_px - 1
+        if abs(off) > EXIF_DISAGREES:
+            warnings.append(f"the self-calibrated focal length, {calibration.K[0, 0]:.1f} px, is {100 * off:+.1f} % "
+                            f"from the EXIF's {exif_focal_px:.1f} px: if the EXIF is right, give --focal "
+                            f"{exif_focal_px:.1f}")
+    if report.n_held_out:
+        warnings.append(f"{report.n_held_out} tracks of the lips and jaw moved apart from the rest of the head "
+                        "between the views (a talking subject?) and were left out of the calibration" +
+                        ("; the focal length may still be a few per cent off: give it with --focal PX or --fov DEG "
+                         "if it is known" if report.focal_source == "self-calibration" else ""))
+    return warnings
+
+
+EXIF_DISAGREES = 0.05  # phones round the 35 mm equivalent to a millimetre (26 mm: ±2 %)
 
 
 def load_images(images) -> dict[str, np.ndarray]:
@@ -212,7 +236,9 @@ def calibrated_cameras(calibration, views: list[str], size) -> Cameras:
     """A `Calibration` as the Cameras of cameras.json, views named `views` (index order)."""
     source = calibration.report.focal_source
     method = {"self-calibration": "self-calibration (absolute dual quadric, zero skew, unit aspect)",
-              "sweep": "focal length swept over fields of view, then adjusted where the views pin it down"}.get(
+              "sweep": "focal length swept over fields of view, then adjusted where the views pin it down",
+              "EXIF, adjusted": "focal length from the photographs' EXIF as a start, then adjusted where the views "
+                                "pin it down"}.get(
         source, f"focal length given ({source})")
     extra = {"method": f"{method} + bundle adjustment", "focal_source": source,
              "reprojection_rmse_px": float(calibration.rmse)}

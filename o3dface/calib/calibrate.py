@@ -85,7 +85,14 @@ class CalibrationParams:
     radial_terms: 1 (k1) or 2 (k1, k2) estimates a radial lens distortion (0: a pinhole
     camera): the pinhole calibration first, then one bundle adjustment over its inliers
     with the distortion free, then the whole calibration again on the sightings taken
-    back through that distortion (`_with_radial_distortion`)."""
+    back through that distortion (`_with_radial_distortion`).
+    fallback_focal_px: where the views refuse the self-calibration, the focal length that
+    starts the bundle adjustment instead, before any sweep (the photographs' EXIF, named
+    `fallback_source`): held, then freed and kept free where the views pin it down better
+    than `fallback_std` (relative; the EXIF's own uncertainty: a 35 mm equivalent in whole
+    millimetres is 1-2 % at 26-50 mm) and within `max_focal_move` of it (the source then
+    reads "EXIF, adjusted"); the refusal is kept in the report (`refusal`). Not used when
+    the focal length is given."""
     projective: ProjectiveParams = ProjectiveParams()
     selfcalib: SelfCalibParams = SelfCalibParams()
     bundle: BundleParams = BundleParams()
@@ -110,6 +117,9 @@ class CalibrationParams:
     trim_rounds: int = 8
     trim_shift_sigmas: float = 3.0
     radial_terms: int = 0
+    fallback_focal_px: float | None = None
+    fallback_source: str = "EXIF"
+    fallback_std: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -134,6 +144,7 @@ class CalibrationReport:
     n_trimmed: int = 0
     timings: dict = field(default_factory=dict)
     distortion_std: tuple[float, float] | None = None
+    refusal: str | None = None
 
 
 @dataclass(frozen=True)
@@ -251,7 +262,7 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
         try:
             metric, source = self_calibrate(projective.P, projective.X, seen, reference, params.selfcalib), "self-calibration"
         except DegenerateInputError as error:
-            if not (params.focal_sweep or params.sweep_start):
+            if not (params.focal_sweep or params.sweep_start or params.fallback_focal_px):
                 raise
             metric, source, refusal = None, "sweep", error
     timings["selfcalib"], clock = time.perf_counter() - clock, time.perf_counter()
@@ -261,11 +272,20 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
             result = _adjust_with_outlier_rounds(metric, obs, inliers, reference, frame, params, source != "self-calibration")
             _check_result(result, frame, params, metric.K[0, 0] * frame.scale, source != "self-calibration")
         except DegenerateInputError as error:
-            if source != "self-calibration" or not (params.focal_sweep or params.sweep_start):
+            if source != "self-calibration" or not (params.focal_sweep or params.sweep_start or params.fallback_focal_px):
                 raise
             metric, source, inliers, refusal = None, "sweep", projective.inliers.copy(), error
-    released = False
-    if metric is None:
+    released, refused = False, None
+    if metric is None and params.fallback_focal_px:  # the photographs' EXIF, before any sweep
+        metric = upgrade_for_focal(projective.P, projective.X, seen, reference, params.fallback_focal_px / frame.scale,
+                                   params.selfcalib)
+        _check_rotation(metric.R, params)
+        result = _adjust_with_outlier_rounds(metric, obs, inliers, reference, frame, params, True)
+        _check_result(result, frame, params, params.fallback_focal_px, True)
+        result, released = _release_focal(result, obs, inliers, reference, frame,
+                                          replace(params, max_focal_std=min(params.max_focal_std, params.fallback_std)))
+        source, refused = params.fallback_source + (", adjusted" if released else ""), str(refusal)
+    elif metric is None:
         metric, result = _focal_sweep(projective, obs, inliers, reference, frame, params)
         _check_rotation(metric.R, params)
         result, released = _release_focal(result, obs, inliers, reference, frame, params)
@@ -296,7 +316,7 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
         len(every.view), int(all_inliers.sum()), projective.reference_pair, projective.rmse * frame.scale,
         metric.residual, metric.singular_values / metric.singular_values[0],
         metric.K[0, 0] * frame.scale, result.intrinsic_std_px, max_relative_rotation_deg(metric.R), source,
-        int((~trusted).sum()), int((trusted & ~kept).sum()), timings)
+        int((~trusted).sum()), int((trusted & ~kept).sum()), timings, refusal=refused)
     return Calibration(frame.matrix @ result.K, result.R, result.t, points,
                        track_rms_errors(every.track[all_inliers], errors[all_inliers] * frame.scale, len(points)),
                        all_inliers, result.rmse, report)

@@ -26,7 +26,9 @@ class CaptureConditions:
     (subjects with blendshapes: ICT identities). wobble_deg: per-view std of the head's
     pitch and roll; sway: std of its translation (x head height); axis_drift_deg: how far
     the turning axis tilts from the first view to the last. click_outliers: clicks moved
-    10-30 px off. shuffle_names: IMG_NNNN files numbered out of turning order."""
+    10-30 px off. shuffle_names: IMG_NNNN files numbered out of turning order. exif: JPEG
+    files carry the 35 mm equivalent focal length in their EXIF, rounded to a millimetre
+    as cameras write it."""
     lighting: bool = False
     background: str = "white"
     sensor_noise: float = 0.0
@@ -43,6 +45,7 @@ class CaptureConditions:
     axis_drift_deg: float = 0.0
     click_outliers: int = 0
     shuffle_names: bool = False
+    exif: bool = False
 
     def check(self) -> None:
         """Raise InputError naming the option that is out of range."""
@@ -59,6 +62,8 @@ class CaptureConditions:
             raise InputError("--jpeg-quality", f"quality must be between 1 and 100 (0: PNG), got {self.jpeg_quality}")
         if len(self.distortion) != 2 or not all(abs(k) <= 1.0 for k in self.distortion):
             raise InputError("--distortion", f"needs two coefficients k1,k2 within +-1, got {self.distortion}")
+        if self.exif and not self.jpeg_quality:
+            raise InputError("--exif", "EXIF is written into JPEG files: give --jpeg-quality too")
         unknown = [e for e in self.expressions if e not in EXPRESSIONS]
         if unknown:
             raise InputError("--expressions", f"unknown {', '.join(unknown)} (known: {', '.join(EXPRESSIONS)})")

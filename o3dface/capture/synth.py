@@ -149,7 +149,8 @@ def make_dataset(subject: Subject, out_dir: str | Path, params: SynthParams = Sy
         rendering = raycast(mesh, cameras.K, view.R, view.t, RenderParams(params.size, lit=False), cameras.distortion)
         settings = draw_settings(capture, shot_rng)
         image = photograph(rendering, room, capture, settings, shot_rng)
-        write_image(out / "images" / name, image, protect, jpeg_quality=capture.jpeg_quality or 95)
+        write_image(out / "images" / name, image, protect, jpeg_quality=capture.jpeg_quality or 95,
+                    focal_35mm=focal_35mm(cameras) if capture.exif else None)
         clicks = visible_clicks(seen_landmarks, cameras, name, mesh_scene(mesh))
         for label, xy in clicks.items():
             points[label][name] = np.clip(xy + noise[i, LABELS.index(label)], -0.5, np.array(params.size) - 0.5)
@@ -212,6 +213,12 @@ def with_texture_scale(subject: Subject, scale: float) -> Subject:
     mesh = o3d.geometry.TriangleMesh(subject.mesh)
     mesh.textures = [o3d.geometry.Image(np.ascontiguousarray(cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)))]
     return replace(subject, mesh=mesh)
+
+
+def focal_35mm(cameras: Cameras) -> int:
+    """The 35 mm equivalent focal length of `cameras` in whole millimetres, as EXIF holds
+    it: the focal length over the image's diagonal, times the 43.27 mm diagonal of 35 mm film."""
+    return int(round(cameras.K[0, 0] * np.hypot(36.0, 24.0) / np.hypot(*cameras.size)))
 
 
 def _expressions(subject: Subject, capture: CaptureConditions, views: int, rng) -> np.ndarray | None:
