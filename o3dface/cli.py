@@ -166,7 +166,8 @@ def _reconstruct(folder: Path, features: Path | None, generic: str, out: Path, r
     refuse_overwrite(out, protect)
     params = params or ReconstructParams()
     photos = load_images(image_folder(folder))
-    exif = exif_focal_px(image_files(image_folder(folder)))
+    given = params.calibration.focal_given
+    exif = None if given else exif_focal_px(image_files(image_folder(folder)))
     if exif is not None:  # the photographs are read once, as a dict: their EXIF is read here
         params = replace(params, calibration=replace(params.calibration, fallback_focal_px=exif))
     clicks = s1_for_photos(photos, features, folder, say)
@@ -212,9 +213,10 @@ def run_calibrate(args) -> int:
     photos = load_images(images)
     size = next(iter(photos.values())).shape[1::-1]
     clicks = read_features(features, image_size=tuple(size), views=list(photos))
-    exif = exif_focal_px(image_files(images))
+    given = params.calibration.focal_given
+    exif = None if given else exif_focal_px(image_files(images))
     if exif is not None:
-        print(f"the photographs' EXIF gives a focal length of {exif:.1f} px: held if the views refuse to "
+        print(f"the photographs' EXIF gives a focal length of {exif:.1f} px: the start if the views refuse to "
               "self-calibrate", file=sys.stderr)
     tracks = build_tracks(photos, clicks, params.features)
     calibration = calibrate_tracks(tracks, tuple(size), replace(params.calibration, fallback_focal_px=exif))

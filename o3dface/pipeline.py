@@ -92,12 +92,13 @@ def reconstruct(images, features, generic: str | None = None, *,
     if generic is not None:
         params = replace(params, generic=generic)
     photos = load_images(images)
-    exif = params.calibration.fallback_focal_px
-    if exif is None and not isinstance(images, dict):
+    given = params.calibration.focal_given
+    exif = None if given else params.calibration.fallback_focal_px
+    if exif is None and not (given or isinstance(images, dict)):
         exif = exif_focal_px(image_files(images) if isinstance(images, (str, Path)) else images)
     if exif is not None:
         say(f"the photographs' {params.calibration.fallback_source} gives a focal length of {exif:.1f} px: "
-            "held if the views refuse to self-calibrate")
+            "the start if the views refuse to self-calibrate")
         params = replace(params, calibration=replace(params.calibration, fallback_focal_px=exif))
     clicks = features if isinstance(features, Features) else read_features(
         features, image_size=_size(photos), views=list(photos))

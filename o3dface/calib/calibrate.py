@@ -121,6 +121,11 @@ class CalibrationParams:
     fallback_source: str = "EXIF"
     fallback_std: float = 0.01
 
+    @property
+    def focal_given(self) -> bool:
+        """Whether the focal length is known (`focal_px` or `fov_deg`): then held."""
+        return self.focal_px is not None or self.fov_deg is not None
+
 
 @dataclass(frozen=True)
 class CalibrationReport:
