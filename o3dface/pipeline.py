@@ -166,7 +166,8 @@ def calibration_warnings(calibration: Calibration, exif_focal_px: float | None =
     few per cent off (the photo preset on ict:1-3: 1.8-8 %, against 0.02-0.04 % for the
     same captures without expressions), a bias its standard deviation does not show. A
     self-calibration refused and replaced by the EXIF's focal length says so; one that
-    lands more than EXIF_DISAGREES from the EXIF's is named beside it."""
+    lands more than EXIF_DISAGREES from the EXIF's is named beside it; a lens distortion
+    asked for and not estimated says why."""
     report, warnings = calibration.report, []
     if report.refusal is not None:
         how = ("started the bundle adjustment instead, which then pinned it down" if report.focal_source.endswith("adjusted")
@@ -179,6 +180,8 @@ def calibration_warnings(calibration: Calibration, exif_focal_px: float | None =
             warnings.append(f"the self-calibrated focal length, {calibration.K[0, 0]:.1f} px, is {100 * off:+.1f} % "
                             f"from the EXIF's {exif_focal_px:.1f} px: if the EXIF is right, give --focal "
                             f"{exif_focal_px:.1f}")
+    if report.lens_refusal is not None:
+        warnings.append(f"calibrated as a pinhole: {report.lens_refusal}")
     if report.n_held_out:
         warnings.append(f"{report.n_held_out} tracks of the lips and jaw moved apart from the rest of the head "
                         "between the views (a talking subject?) and were left out of the calibration" +

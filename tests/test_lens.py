@@ -17,6 +17,7 @@ from o3dface.calib.simulate import SceneParams, make_scene
 from o3dface.cli import main
 from o3dface.errors import InputError
 from o3dface.io import Cameras, View, read_cameras
+from o3dface.pipeline import calibration_warnings
 
 
 def _through_lens(scene, k) -> Observations:
@@ -53,18 +54,42 @@ def test_the_bundle_adjustment_recovers_k1_k2_with_the_focal_length():
 
 
 def test_asked_for_the_distortion_the_calibration_finds_the_focal_length_a_pinhole_misses():
-    scene = make_scene(SceneParams(noise_px=0.3), seed=3)
+    scene = make_scene(SceneParams(noise_px=0.3, distance=0.6), seed=3)  # the head out to 0.19 of the focal length
     obs = _through_lens(scene, (-0.1, 0.0))
     pinhole = calibrate(obs, scene.image_size)
     lens = calibrate(obs, scene.image_size, params=CalibrationParams(radial_terms=1))
-    assert abs(pinhole.K[0, 0] / scene.K[0, 0] - 1) > 0.005
-    assert abs(lens.K[0, 0] / scene.K[0, 0] - 1) < 0.003
-    assert pinhole.distortion is None and -0.15 < lens.distortion[0] < -0.02 and lens.distortion[1] == 0
+    assert abs(pinhole.K[0, 0] / scene.K[0, 0] - 1) > 0.01  # 1.97 %
+    assert abs(lens.K[0, 0] / scene.K[0, 0] - 1) < 0.005    # 0.29 %
+    assert pinhole.distortion is None and -0.2 < lens.distortion[0] < -0.05 and lens.distortion[1] == 0
     assert lens.report.distortion_std[0] > 0
     # its sightings, taken back through the lens, are where its pinhole K sees them
     back = lens.undistort(obs.xy)
     assert np.abs(back - obs.xy).max() > 0.1
     np.testing.assert_allclose(undistort(back, lens.K, (0.0, 0.0)), back)
+
+
+def test_where_the_views_do_not_determine_k1_the_pinhole_stays_and_says_why():
+    scene = make_scene(SceneParams(noise_px=0.5), seed=4)  # a pinhole, noisy sightings of a small head
+    calib = calibrate(scene.observations, scene.image_size, params=CalibrationParams(radial_terms=1))
+    assert calib.distortion is None and "do not determine" in calib.report.lens_refusal
+    [warning] = calibration_warnings(calib)
+    assert warning.startswith("calibrated as a pinhole")
+
+
+def test_a_face_that_moves_between_the_views_keeps_the_pinhole():
+    """A jaw opening and closing (the points below y = -0.03 m drop by up to 4 mm a view),
+    through a barrel lens: held out as moving, its motion would pass for a lens."""
+    scene = make_scene(SceneParams(n_points=400, noise_px=0.3), seed=0)
+    obs = scene.observations
+    lower = scene.points[:, 1] < -0.03
+    drop = np.random.default_rng(0).uniform(0, 0.004, len(scene.R))
+    X = scene.points[obs.track] - np.outer(np.where(lower[obs.track], drop[obs.view], 0.0), [0, 1, 0])
+    cam = np.einsum("kij,kj->ki", scene.R[obs.view], X) + scene.t[obs.view]
+    xy = distort(cam[:, :2] / cam[:, 2:] * scene.K[0, 0] + scene.K[:2, 2], scene.K, (-0.1, 0.0))
+    moving = Observations(obs.view, obs.track, xy + np.random.default_rng(1).normal(0, 0.3, xy.shape))
+    calib = calibrate(moving, scene.image_size, params=CalibrationParams(radial_terms=1), suspect=lower)
+    assert calib.report.n_held_out and calib.distortion is None
+    assert "moved with the face" in calib.report.lens_refusal
 
 
 @pytest.mark.parametrize("params", [CalibrationParams(radial_terms=3),

@@ -85,7 +85,8 @@ class CalibrationParams:
     radial_terms: 1 (k1) or 2 (k1, k2) estimates a radial lens distortion (0: a pinhole
     camera): the pinhole calibration first, then one bundle adjustment over its inliers
     with the distortion free, then the whole calibration again on the sightings taken
-    back through that distortion (`_with_radial_distortion`).
+    back through that distortion (`_with_radial_distortion`; kept where k1 is at least
+    `min_lens_sigmas` of its deviation and the face did not move).
     fallback_focal_px: where the views refuse the self-calibration, the focal length that
     starts the bundle adjustment instead, before any sweep (the photographs' EXIF, named
     `fallback_source`): held, then freed and kept free where the views pin it down better
@@ -120,6 +121,7 @@ class CalibrationParams:
     fallback_focal_px: float | None = None
     fallback_source: str = "EXIF"
     fallback_std: float = 0.01
+    min_lens_sigmas: float = 2.0
 
     @property
     def focal_given(self) -> bool:
@@ -150,6 +152,7 @@ class CalibrationReport:
     timings: dict = field(default_factory=dict)
     distortion_std: tuple[float, float] | None = None
     refusal: str | None = None
+    lens_refusal: str | None = None
 
 
 @dataclass(frozen=True)
@@ -223,16 +226,26 @@ def _with_radial_distortion(observations: Observations, image_size, params: Cali
     trusted tracks') with the distortion free, then the pinhole calibration again on the
     sightings undistorted by what that found. Its K differs a little from the one the
     distortion was found with; the centre held, the distortion is the same with
-    k1 (f/f')², k2 (f/f')⁴ for the new focal length f'."""
+    k1 (f/f')², k2 (f/f')⁴ for the new focal length f'. The pinhole stays, the reason in
+    the report (`lens_refusal`), where the face moved between the views (lips and jaw
+    held out: the rest still moves a little, and a lens takes up that motion: the photo
+    preset's ict:2 gave k1 = +0.36 and a focal length 14 % off), or where the views do
+    not determine k1 (|k1| under `min_lens_sigmas` deviations: on a pinhole capture at
+    640x480, k1 -0.037 ± 0.033 cost 0.8 % of focal error)."""
     pinhole = replace(params, radial_terms=0)
     first = _pinhole(observations, image_size, pinhole, suspect)
+    if first.report.n_held_out:
+        return _without_lens(first, f"{first.report.n_held_out} tracks of the lips and jaw moved with the face: "
+                                    "a lens's distortion cannot be told from that motion")
     frame = ImageFrame.of(image_size)
     trusted = first.inliers & ~suspect[observations.track] if first.report.n_held_out else first.inliers
     normalised = observations.with_xy(frame.normalise(observations.xy)).select(trusted)
     lens = bundle_adjust(np.linalg.inv(frame.matrix) @ first.K, first.R, first.t, first.points, normalised,
                          first.report.reference_pair[0], frame.scale,
-                         replace(params.bundle, radial_terms=params.radial_terms,
-                                 hold_focal=params.focal_px is not None or params.fov_deg is not None))
+                         replace(params.bundle, radial_terms=params.radial_terms, hold_focal=params.focal_given))
+    k1, k1_std = lens.distortion[0], lens.distortion_std[0]
+    if not abs(k1) >= params.min_lens_sigmas * k1_std:
+        return _without_lens(first, f"the views do not determine the lens's distortion (k1 {k1:+.4f} ± {k1_std:.4f})")
     K = frame.matrix @ lens.K
     second = _pinhole(observations.with_xy(undistort(observations.xy, K, lens.distortion)), image_size, pinhole,
                       suspect)
@@ -240,6 +253,10 @@ def _with_radial_distortion(observations: Observations, image_size, params: Cali
     std = tuple(float(v) for v in np.nan_to_num(lens.distortion_std, nan=0.0) * scale)
     return replace(second, distortion=tuple(float(v) for v in lens.distortion * scale),
                    report=replace(second.report, distortion_std=std))
+
+
+def _without_lens(calibration: Calibration, reason: str) -> Calibration:
+    return replace(calibration, report=replace(calibration.report, lens_refusal=reason))
 
 
 def _calibrate(observations: Observations, image_size, params: CalibrationParams, suspect: np.ndarray) -> Calibration:
