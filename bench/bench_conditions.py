@@ -11,7 +11,8 @@ height 2), with the focal error against the true K. A run that raises is a row t
 
 Environment: O3DFACE_BENCH_SUBJECTS (default "sample ict:1 ict:2 ict:3"),
 O3DFACE_BENCH_SEEDS (default 2), O3DFACE_BENCH_CONDITIONS (names below; default all),
-O3DFACE_BENCH_SIZE (default 1024).
+O3DFACE_BENCH_SIZE (default 1024), O3DFACE_BENCH_COLMAP=1 (pycolmap's focal error on the
+same images beside ours).
 """
 from __future__ import annotations
 
@@ -69,6 +70,7 @@ def run() -> list[dict]:
     seeds = range(int(os.environ.get("O3DFACE_BENCH_SEEDS", "2")))
     names = os.environ.get("O3DFACE_BENCH_CONDITIONS", " ".join(CONDITIONS)).split()
     side = int(os.environ.get("O3DFACE_BENCH_SIZE", "1024"))
+    with_colmap = os.environ.get("O3DFACE_BENCH_COLMAP", "") == "1"
     rows = []
     for spec in subjects:
         subject = load_subject(spec)
@@ -77,17 +79,35 @@ def run() -> list[dict]:
             capture = conditions_from(preset, **fields)
             for seed in seeds:
                 params = SynthParams(views=9, yaw_deg=40.0, noise_px=0.5, size=(side, side), seed=seed, capture=capture)
-                rows.append({"condition": name, "subject": spec, "seed": seed, **measure(subject, params, *radial)})
+                rows.append({"condition": name, "subject": spec, "seed": seed,
+                             **measure(subject, params, *(radial or [0]), with_colmap=with_colmap)})
                 print(rows[-1], flush=True)
     return rows
 
 
-def measure(subject, params: SynthParams, radial_terms: int = 0) -> dict:
-    """Synthesise, reconstruct and measure one dataset; errors become the row's status."""
+def measure(subject, params: SynthParams, radial_terms: int = 0, with_colmap: bool = False) -> dict:
+    """Synthesise, reconstruct and measure one dataset; errors become the row's status.
+    With `with_colmap`, pycolmap's focal error on the same images too (SIMPLE_RADIAL where
+    the lens is estimated, else SIMPLE_PINHOLE)."""
     with tempfile.TemporaryDirectory(prefix="o3dface-bench-") as tmp:
         folder = Path(tmp) / "ds"
         make_dataset(subject, folder, params)
-        return measure_dataset(folder, radial_terms)
+        row = measure_dataset(folder, radial_terms)
+        if with_colmap:
+            row["colmap_focal_err_pct"] = colmap_focal_error(folder, "SIMPLE_RADIAL" if radial_terms else "SIMPLE_PINHOLE")
+        return row
+
+
+def colmap_focal_error(folder: Path, camera_model: str = "SIMPLE_PINHOLE") -> float | None:
+    """pycolmap's focal error (%) on the dataset's images, None when it fails."""
+    from o3dface.calib.colmap import ColmapParams, colmap_calibrate, compare
+    truth = read_cameras(folder / "cameras.json")
+    try:
+        result = colmap_calibrate(folder / "images", sorted(truth.views), params=ColmapParams(camera_model=camera_model))
+    except Exception as e:  # pycolmap's failure is a figure here
+        print(f"pycolmap failed on {folder}: {e}", flush=True)
+        return None
+    return float(abs(compare(truth, result.cameras).focal_diff_pct))
 
 
 def measure_dataset(folder: Path, radial_terms: int = 0) -> dict:

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.bench_conditions import measure_dataset
+from bench.bench_conditions import colmap_focal_error, measure_dataset
 from o3dface.capture.conditions import conditions_from
 from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 
@@ -122,19 +122,6 @@ def run_one(job: tuple[str, str, int, bool]) -> dict:
     row = {"capture": name, "subject": spec, "seed": seed, **measure_dataset(folder)}
     row["colmap_focal_err_pct"] = colmap_focal_error(folder) if with_colmap else None
     return row
-
-
-def colmap_focal_error(folder: Path) -> float | None:
-    """pycolmap's focal error (%) on the dataset's images, None when it fails."""
-    from o3dface.calib.colmap import ColmapParams, colmap_calibrate, compare
-    from o3dface.io import read_cameras
-    truth = read_cameras(folder / "cameras.json")
-    try:
-        result = colmap_calibrate(folder / "images", sorted(truth.views), params=ColmapParams())
-    except Exception as e:  # pycolmap's failure is a figure here
-        print(f"pycolmap failed on {folder}: {e}", flush=True)
-        return None
-    return float(abs(compare(truth, result.cameras).focal_diff_pct))
 
 
 def summarise(rows: list[dict]) -> list[dict]:

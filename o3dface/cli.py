@@ -185,8 +185,8 @@ def add_calibrate(commands) -> None:
     p.add_argument("--features", type=Path, help="features.json with the clicks (default: DIR/features.json)")
     p.add_argument("--out", required=True, type=Path, help="cameras.json to write (not inside DIR)")
     p.add_argument("--colmap", action="store_true",
-                   help="also run pycolmap on the images (its own SIFT and mapper) and its mapper on our "
-                        "matches, and compare both with ours")
+                   help="also run pycolmap on the images (its own SIFT and mapper; SIMPLE_RADIAL with --radial) "
+                        "and its mapper on our matches, and compare both with ours")
     p.add_argument("--free-principal-point", action="store_true",
                    help="estimate the principal point too (default: held at the image centre) and report "
                         "how well it is determined")
@@ -228,10 +228,11 @@ def run_calibrate(args) -> int:
     cameras = replace(cameras, extra={**cameras.extra, "intrinsic_std_px": jsonable(dict(zip(("f", "cx", "cy"), std))),
                                       "warnings": warnings})
     if args.colmap:
-        from .calib.colmap import colmap_calibrate, colmap_from_matches, compare
-        own = colmap_calibrate(images, tracks.views)
+        from .calib.colmap import ColmapParams, colmap_calibrate, colmap_from_matches, compare
+        lens = "SIMPLE_RADIAL" if args.radial else "SIMPLE_PINHOLE"  # its camera as ours: with a lens when asked
+        own = colmap_calibrate(images, tracks.views, params=ColmapParams(camera_model=lens))
         ours_matches = colmap_from_matches(tracks.observations(), tuple(size), tracks.views)
-        comparison = {"sift": compare(own.cameras, cameras).summary(),
+        comparison = {"sift": {**compare(own.cameras, cameras).summary(), "camera_model": lens},
                       "our_matches": compare(ours_matches.cameras, cameras).summary()}
         cameras = replace(cameras, extra={**cameras.extra, "colmap": jsonable(comparison)})
         for name, c in comparison.items():

@@ -121,3 +121,11 @@ def test_a_reconstruction_through_a_barrel_lens_writes_the_lens_it_found(tmp_pat
     errors = np.concatenate([np.linalg.norm([image.project_point(model.points3D[p.point3D_id].xyz) - p.xy
                                              for p in image.points2D], axis=1) for image in model.images.values()])
     assert np.percentile(errors, 95) < 0.35
+
+
+def test_calibrate_with_the_lens_compares_with_pycolmap_s_camera_with_one(tmp_path):
+    data, out = tmp_path / "bent", tmp_path / "cal" / "cameras.json"
+    assert main(["synth", "--views", "9", "--size", "768x768", "--noise", "0.5", "--distortion=-0.1,0", "--out", str(data)]) == 0
+    assert main(["calibrate", str(data), "--radial", "1", "--colmap", "--out", str(out)]) == 0
+    colmap = json.loads(out.read_text())["colmap"]
+    assert colmap["sift"]["camera_model"] == "SIMPLE_RADIAL" and np.isfinite(colmap["sift"]["focal_diff_pct"])
