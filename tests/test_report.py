@@ -134,6 +134,17 @@ def test_outline_follows_the_lens_distortion(tmp_path):
     assert overlap(pinhole) < overlap(cameras) - 0.02
 
 
+def test_the_calibration_table_carries_the_focal_source_the_lens_and_the_warnings(written):
+    from o3dface.report.pages import calibration_table
+    _, result, _ = written
+    cameras = replace(result.cameras, extra={**result.cameras.extra, "focal_source": "EXIF",
+                                             "distortion": {"model": "radial", "k": [-0.04, 0.0]}})
+    warnings = ["self-calibration refused (the focal length is undetermined); the focal length of the "
+                "photographs' EXIF was held instead: 1673.4 px"]
+    rows = dict(calibration_table(cameras, {"warnings": warnings}).rows)
+    assert rows["focal source"] == "EXIF" and "-0.04" in rows["distortion"] and rows["warning"] == warnings[0]
+
+
 def test_overlay_measures_the_s1_reprojection_error(written):
     _, result, _ = written
     name = list(result.cameras.views)[0]

@@ -65,7 +65,9 @@ def evaluation_page(evaluation, model: o3d.geometry.TriangleMesh, model_landmark
 
 def calibration_table(cameras: Cameras, report: dict) -> Table:
     """Focal length, principal point, reprojection error and where the focal length came
-    from (with any fallback), from cameras.json's fields and the calibration report."""
+    from (with any fallback), from cameras.json's fields and the calibration report, and
+    the calibration's warnings (a moving face, a refusal the EXIF replaced, a lens not
+    estimated)."""
     K, extra = cameras.K, cameras.extra
     calibration = report.get("calibration") or {}
     rows = [("focal length", f"{K[0, 0]:.2f} px" + ("" if np.isclose(K[0, 0], K[1, 1]) else f" x, {K[1, 1]:.2f} px y")),
@@ -86,6 +88,7 @@ def calibration_table(cameras: Cameras, report: dict) -> Table:
             rows.append((key.replace("_", " "), value if isinstance(value, str) else str(value)))
     if "distortion" in extra:
         rows.append(("distortion", str(extra["distortion"])))
+    rows += [("warning", text) for text in report.get("warnings") or ()]  # as the console gave them
     return Table("Calibration", tuple(rows))
 
 
