@@ -30,9 +30,9 @@ from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.evaluation.scan import face_cloud, face_region, normalisation
 from o3dface.filters.quality import make_mesh
 from o3dface.filters.quality import measure as mesh_quality
-from o3dface.io import Cameras, exif_focal_px, image_files, read_cameras, read_landmarks, read_mesh
+from o3dface.io import Cameras, image_files, read_cameras, read_landmarks, read_mesh
 from o3dface.landmarks.supply import s1_for_photos
-from o3dface.pipeline import ReconstructParams, load_images, reconstruct
+from o3dface.pipeline import ReconstructParams, load_images, reconstruct, with_exif_focal
 from o3dface.raycasting import float_tensor, mesh_scene
 from o3dface.transforms import fit_similarity
 
@@ -120,8 +120,9 @@ def measure_dataset(folder: Path, radial_terms: int = 0) -> dict:
         photos = load_images(folder / "images")
         clicks = s1_for_photos(photos, folder / "features.json", folder, lambda m: None)
         defaults = ReconstructParams()
-        params = replace(defaults, calibration=replace(defaults.calibration, radial_terms=radial_terms,
-                                                       fallback_focal_px=exif_focal_px(image_files(folder / "images"))))
+        calibration = with_exif_focal(replace(defaults.calibration, radial_terms=radial_terms),
+                                      image_files(folder / "images"))
+        params = replace(defaults, calibration=calibration)
         result = reconstruct(photos, clicks, params=params, progress=lambda m: None)
     except Exception as e:  # a failure is a result here
         return {"status": f"{type(e).__name__}: {e}"[:160], "rms": None, "rms_seen": None, "unseen_share": None,

@@ -133,10 +133,8 @@ def add_focal_options(p, sweep: bool = True) -> None:
 def calibration_params(args, calibration):
     """`calibration` (CalibrationParams) with the focal options of `args`."""
     from dataclasses import replace
-    if args.focal is not None and not args.focal > 0:
-        raise InputError("--focal", f"must be a positive number of pixels, got {args.focal:g}")
-    if args.fov is not None and not 5 <= args.fov <= 150:
-        raise InputError("--fov", f"must be between 5 and 150 degrees, got {args.fov:g}")
+    from .calib.calibrate import check_known_focal
+    check_known_focal(args.focal, args.fov, ("--focal", "--fov"))
     return replace(calibration, focal_px=args.focal, fov_deg=args.fov, focal_sweep=args.sweep,
                    radial_terms=args.radial)
 
@@ -159,17 +157,15 @@ def _reconstruct(folder: Path, features: Path | None, generic: str, out: Path, r
     """Reconstruct from `folder`'s photos and `features` (None: the landmarks are detected;
     a file lacking labels is completed with detected ones; `landmarks.supply`)."""
     from dataclasses import replace
-    from .io import exif_focal_px, image_files, image_folder, refuse_overwrite
+    from .io import image_files, image_folder, refuse_overwrite
     from .landmarks.supply import s1_for_photos
-    from .pipeline import ReconstructParams, load_images, reconstruct, write_outputs
+    from .pipeline import ReconstructParams, load_images, reconstruct, with_exif_focal, write_outputs
     protect = (folder,) if features is None else (folder, features)
     refuse_overwrite(out, protect)
     params = params or ReconstructParams()
     photos = load_images(image_folder(folder))
-    given = params.calibration.focal_given
-    exif = None if given else exif_focal_px(image_files(image_folder(folder)))
-    if exif is not None:  # the photographs are read once, as a dict: their EXIF is read here
-        params = replace(params, calibration=replace(params.calibration, fallback_focal_px=exif))
+    # the photographs go on as a dict, read once: their EXIF is read here
+    params = replace(params, calibration=with_exif_focal(params.calibration, image_files(image_folder(folder))))
     clicks = s1_for_photos(photos, features, folder, say)
     result = reconstruct(photos, clicks, generic, params=params, cache_dir=out / ".stages",
                          resume=resume, progress=say)
@@ -197,10 +193,10 @@ def add_calibrate(commands) -> None:
 def run_calibrate(args) -> int:
     from dataclasses import replace
     from .features.points import build_tracks
-    from .io import exif_focal_px, image_files, jsonable, read_features, refuse_overwrite, write_cameras, write_point_cloud
+    from .io import image_files, jsonable, read_features, refuse_overwrite, write_cameras, write_point_cloud
     from .io import image_folder
     from .pipeline import (ReconstructParams, calibrate_tracks, calibrated_cameras, calibration_warnings,
-                           describe_distortion, load_images)
+                           describe_distortion, describe_exif, load_images, with_exif_focal)
     params = ReconstructParams()
     params = replace(params, calibration=calibration_params(args, params.calibration))
     if args.free_principal_point:
@@ -213,13 +209,12 @@ def run_calibrate(args) -> int:
     photos = load_images(images)
     size = next(iter(photos.values())).shape[1::-1]
     clicks = read_features(features, image_size=tuple(size), views=list(photos))
-    given = params.calibration.focal_given
-    exif = None if given else exif_focal_px(image_files(images))
+    settings = with_exif_focal(params.calibration, image_files(images))
+    exif = None if settings.focal_given else settings.fallback_focal_px
     if exif is not None:
-        print(f"the photographs' EXIF gives a focal length of {exif:.1f} px: the start if the views refuse to "
-              "self-calibrate", file=sys.stderr)
+        print(describe_exif(settings), file=sys.stderr)
     tracks = build_tracks(photos, clicks, params.features)
-    calibration = calibrate_tracks(tracks, tuple(size), replace(params.calibration, fallback_focal_px=exif))
+    calibration = calibrate_tracks(tracks, tuple(size), settings)
     warnings = calibration_warnings(calibration, exif)
     for warning in warnings:
         print(f"warning: {warning}", file=sys.stderr)

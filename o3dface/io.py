@@ -25,6 +25,7 @@ import open3d as o3d
 
 from .errors import ImageError, MeshError, OutputError, SchemaError
 from .labels import LABELS
+from .lens import bend
 
 
 # ---------------------------------------------------------------- data types
@@ -79,9 +80,7 @@ class Cameras:
         # einsum: several times faster than BLAS for (n, 3) x (3, 3) products here
         cam = np.einsum("ij,nj->ni", v.R, np.asarray(points, float)) + v.t
         if self.distortion is not None:
-            k1, k2 = self.distortion
-            r2 = (cam[:, 0] ** 2 + cam[:, 1] ** 2) / cam[:, 2] ** 2
-            cam = cam * np.column_stack([1 + k1 * r2 + k2 * r2 ** 2] * 2 + [np.ones(len(cam))])
+            cam = cam * np.column_stack([bend(cam[:, :2] / cam[:, 2:], self.distortion)] * 2 + [np.ones(len(cam))])
         pix = np.einsum("ij,nj->ni", self.K, cam)
         return pix[:, :2] / pix[:, 2:3]
 

@@ -22,7 +22,6 @@ import open3d as o3d
 
 from .calib.calibrate import Calibration, CalibrationParams, calibrate
 from .calib.labelled import LabelledParams, triangulate_labelled
-from .calib.lens import distort
 from .calib.observations import Observations
 from .errors import DegenerateInputError, InputError
 from .features.points import MatchParams, TrackParams, Tracks, build_tracks
@@ -92,14 +91,12 @@ def reconstruct(images, features, generic: str | None = None, *,
     if generic is not None:
         params = replace(params, generic=generic)
     photos = load_images(images)
-    given = params.calibration.focal_given
-    exif = None if given else params.calibration.fallback_focal_px
-    if exif is None and not (given or isinstance(images, dict)):
-        exif = exif_focal_px(image_files(images) if isinstance(images, (str, Path)) else images)
+    if not isinstance(images, dict):
+        files = image_files(images) if isinstance(images, (str, Path)) else images
+        params = replace(params, calibration=with_exif_focal(params.calibration, files))
+    exif = None if params.calibration.focal_given else params.calibration.fallback_focal_px
     if exif is not None:
-        say(f"the photographs' {params.calibration.fallback_source} gives a focal length of {exif:.1f} px: "
-            "the start if the views refuse to self-calibrate")
-        params = replace(params, calibration=replace(params.calibration, fallback_focal_px=exif))
+        say(describe_exif(params.calibration))
     clicks = features if isinstance(features, Features) else read_features(
         features, image_size=_size(photos), views=list(photos))
     _check_labels(clicks, features)
@@ -119,11 +116,8 @@ def reconstruct(images, features, generic: str | None = None, *,
     warnings = calibration_warnings(calibration, exif)
     for warning in warnings:
         say(f"warning: {warning}")
-    tracks = replace(tracks, xy=calibration.undistort(tracks.xy))  # where the pinhole K sees them
     cameras = calibrated_cameras(calibration, tracks.views, _size(photos))
     s1, s2, sightings = _points(calibration, tracks, _size(photos), params)
-    if calibration.distortion is not None:  # the sightings as the photographs hold them
-        sightings = sightings.with_xy(distort(sightings.xy, calibration.K, calibration.distortion))
     s1, placed = _detected_on_surface(s1, s2, cameras, clicks)
     deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px, params.min_s2_angle_deg,
                                    params.labelled),
@@ -144,6 +138,21 @@ def reconstruct(images, features, generic: str | None = None, *,
                   sightings, photos)
 
 
+def with_exif_focal(calibration: CalibrationParams, photo_files) -> CalibrationParams:
+    """`calibration` with the photographs' EXIF focal length (`io.exif_focal_px`) as its
+    fallback, where they carry one; not read when the focal length is given or a
+    fallback is already set."""
+    if calibration.focal_given or calibration.fallback_focal_px is not None:
+        return calibration
+    return replace(calibration, fallback_focal_px=exif_focal_px(photo_files))
+
+
+def describe_exif(calibration: CalibrationParams) -> str:
+    """The console's line for a fallback focal length (`with_exif_focal`)."""
+    return (f"the photographs' {calibration.fallback_source} gives a focal length of "
+            f"{calibration.fallback_focal_px:.1f} px: the start if the views refuse to self-calibrate")
+
+
 def describe_distortion(c: Calibration) -> str:
     """The lens for the console: ', radial distortion k1 ... (±std)', or '' for a pinhole."""
     if c.distortion is None:
@@ -159,7 +168,7 @@ def calibrate_tracks(tracks: Tracks, size: tuple[int, int], params: CalibrationP
     return calibrate(tracks.observations(), size, params=params, suspect=tracks.expression_tracks())
 
 
-def calibration_warnings(calibration: Calibration, exif_focal_px: float | None = None) -> list[str]:
+def calibration_warnings(calibration: Calibration, exif_focal: float | None = None) -> list[str]:
     """What the user should know about a calibration that was accepted. Tracks of the lips
     and jaw held out as not rigid with the rest mean a face that moved between the views
     (talking): the rest then still moves a little with it, and the focal length comes out a
@@ -174,12 +183,12 @@ def calibration_warnings(calibration: Calibration, exif_focal_px: float | None =
                else "was held instead")
         warnings.append(f"self-calibration refused ({report.refusal}); the focal length of the photographs' EXIF "
                         f"{how}: {calibration.K[0, 0]:.1f} px")
-    elif exif_focal_px is not None and report.focal_source == "self-calibration":
-        off = calibration.K[0, 0] / exif_focal_px - 1
+    elif exif_focal is not None and report.focal_source == "self-calibration":
+        off = calibration.K[0, 0] / exif_focal - 1
         if abs(off) > EXIF_DISAGREES:
             warnings.append(f"the self-calibrated focal length, {calibration.K[0, 0]:.1f} px, is {100 * off:+.1f} % "
-                            f"from the EXIF's {exif_focal_px:.1f} px: if the EXIF is right, give --focal "
-                            f"{exif_focal_px:.1f}")
+                            f"from the EXIF's {exif_focal:.1f} px: if the EXIF is right, give --focal "
+                            f"{exif_focal:.1f}")
     if report.lens_refusal is not None:
         warnings.append(f"calibrated as a pinhole: {report.lens_refusal}")
     if report.n_held_out:
@@ -254,13 +263,14 @@ def calibrated_cameras(calibration, views: list[str], size) -> Cameras:
 def _points(calibration, tracks, size, params: ReconstructParams
             ) -> tuple[dict[str, np.ndarray], np.ndarray, Observations]:
     """S1 label -> (3,) triangulated from the calibrated cameras with the clicks' own
-    threshold (`calib.labelled`), S2 (n, 3) from the calibration filtered by error, and
-    the inlying sightings of those points (track: index into S1 then S2)."""
+    threshold (`calib.labelled`; the clicks taken back through any lens distortion), S2
+    (n, 3) from the calibration filtered by error, and the inlying sightings of those
+    points as the photographs hold them (track: index into S1 then S2)."""
     X, err = calibration.points, calibration.point_errors
     seen = tracks.observations()
     names = [label for label in tracks.labels if label is not None]
-    labelled = triangulate_labelled(calibration.K, calibration.R, calibration.t, seen, len(names), size,
-                                    params.labelled)
+    labelled = triangulate_labelled(calibration.K, calibration.R, calibration.t,
+                                    seen.with_xy(calibration.undistort(seen.xy)), len(names), size, params.labelled)
     found = np.isfinite(labelled.points[:, 0])
     s1 = {label: labelled.points[i] for i, label in enumerate(names) if found[i]}
     unlabelled = np.arange(len(X)) >= len(names)

@@ -25,6 +25,7 @@ import numpy as np
 import open3d as o3d
 
 from .errors import MeshError
+from .lens import straighten
 from .io import write_image
 from .raycasting import raycasting_scene
 
@@ -100,18 +101,14 @@ def camera_rays(K: np.ndarray, R: np.ndarray, t: np.ndarray, size: tuple[int, in
                 distortion: tuple[float, float] | None = None) -> o3d.core.Tensor:
     """(h, w, 6) rays for `RaycastingScene`: the camera centre and, per pixel centre, the
     world direction whose camera z is 1. A distorted pixel's ray is found by inverting
-    x_d = x (1 + k1 r² + k2 r⁴) by fixed-point iteration (converges for |k r²| well below 1)."""
+    the lens (`lens.straighten`)."""
     w, h = size
     if distortion is None or not np.any(distortion):
         return o3d.t.geometry.RaycastingScene.create_rays_pinhole(
             o3d.core.Tensor(_open3d_intrinsics(K)), o3d.core.Tensor(extrinsic_matrix(R, t)), w, h)
-    k1, k2 = distortion
     u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
     xd = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]], axis=-1)  # zero skew (io.Cameras)
-    x = xd.copy()
-    for _ in range(30):
-        r2 = np.sum(x * x, axis=-1, keepdims=True)
-        x = xd / (1.0 + k1 * r2 + k2 * r2 * r2)
+    x = straighten(xd, distortion)
     directions = np.concatenate([x, np.ones((h, w, 1))], axis=-1) @ np.asarray(R)  # Rᵀ d, per pixel
     origins = np.broadcast_to(-np.asarray(R).T @ np.asarray(t), (h, w, 3))
     return o3d.core.Tensor(np.concatenate([origins, directions], axis=-1).astype(np.float32))

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from o3dface.calib import BundleParams, CalibrationParams, Observations, calibrate
 from o3dface.calib.bundle import bundle_adjust
-from o3dface.calib.lens import distort, undistort
+from o3dface.lens import distort, undistort
 from o3dface.calib.observations import ImageFrame
 from o3dface.calib.selfcalib import to_reference_frame
 from o3dface.calib.simulate import SceneParams, make_scene

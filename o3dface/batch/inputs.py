@@ -48,12 +48,8 @@ class SubjectParams:
                 raise InputError(name, f"must be an integer between {low} and {high}, got {value!r}")
         if not isinstance(self.max_point_error_px, (int, float)) or not 0 < self.max_point_error_px < 1e3:
             raise InputError("max_point_error_px", f"must be a positive number of pixels, got {self.max_point_error_px!r}")
-        if self.focal_px is not None and not (isinstance(self.focal_px, (int, float)) and self.focal_px > 0):
-            raise InputError("focal_px", f"must be a positive number of pixels, got {self.focal_px!r}")
-        if self.fov_deg is not None and not (isinstance(self.fov_deg, (int, float)) and 5 <= self.fov_deg <= 150):
-            raise InputError("fov_deg", f"must be between 5 and 150 degrees, got {self.fov_deg!r}")
-        if self.focal_px is not None and self.fov_deg is not None:
-            raise InputError("fov_deg", "give the focal length or the field of view, not both")
+        from ..calib.calibrate import check_known_focal
+        check_known_focal(self.focal_px, self.fov_deg)
         if self.radial_terms not in (0, 1, 2):
             raise InputError("radial_terms", f"must be 0, 1 (k1) or 2 (k1, k2), got {self.radial_terms!r}")
 

@@ -34,6 +34,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..lens import bend
 from .observations import Observations
 
 
@@ -130,12 +131,8 @@ class _State:
         """(2k,) projection minus sighting, normalised units."""
         Y = self.camera(obs)
         uv = Y[:, :2] / Y[:, 2:]
-        return (uv * (self.K[0, 0] * self.bend(uv))[:, None] + self.K[:2, 2] - obs.xy).ravel()
+        return (uv * (self.K[0, 0] * bend(uv, self.k))[:, None] + self.K[:2, 2] - obs.xy).ravel()
 
-    def bend(self, uv: np.ndarray) -> np.ndarray:
-        """(k,) radial distortion factor 1 + k1 r² + k2 r⁴ at normalised points uv (k, 2)."""
-        r2 = np.einsum("ki,ki->k", uv, uv)
-        return 1 + r2 * (self.k[0] + self.k[1] * r2)
 
     def moved(self, camera_step: np.ndarray, point_step: np.ndarray, free: "_Columns") -> "_State":
         """The state after a step: camera_step over the free camera columns, point_step (m, 3)."""
@@ -254,12 +251,12 @@ class _NormalEquations:
         dY = np.zeros((k, 2, 3))                           # ∂uv/∂Y = 1 / z [[1, 0, -u], [0, 1, -v]]
         dY[:, 0, 0] = dY[:, 1, 1] = 1 / z
         dY[:, :, 2] = -uv / z[:, None]
-        bend, r2 = state.bend(uv), np.einsum("ki,ki->k", uv, uv)
-        # ∂p/∂uv = f (bend I + 2 (k1 + 2 k2 r²) uv uvᵀ); a pinhole: f I
+        factor, r2 = bend(uv, state.k), np.einsum("ki,ki->k", uv, uv)
+        # ∂p/∂uv = f (factor I + 2 (k1 + 2 k2 r²) uv uvᵀ); a pinhole: f I
         slope = 2 * (state.k[0] + 2 * state.k[1] * r2)
-        dY = f * (bend[:, None, None] * dY + (slope[:, None] * uv)[:, :, None] * np.einsum("ki,kij->kj", uv, dY)[:, None, :])
+        dY = f * (factor[:, None, None] * dY + (slope[:, None] * uv)[:, :, None] * np.einsum("ki,kij->kj", uv, dY)[:, None, :])
         RX = np.einsum("kij,kj->ki", R[obs.view], state.points[obs.track])
-        intrinsic = [(bend[:, None] * uv)[:, :, None]]     # ∂p/∂f
+        intrinsic = [(factor[:, None] * uv)[:, :, None]]   # ∂p/∂f
         if free.intrinsics.principal_point:
             intrinsic.append(np.broadcast_to(np.eye(2), (k, 2, 2)))  # ∂p/∂(x0, y0)
         for power in range(1, free.intrinsics.radial_terms + 1):  # ∂p/∂k1 = f r² uv, ∂p/∂k2 = f r⁴ uv

@@ -15,8 +15,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..errors import DegenerateInputError, InputError
+from ..lens import undistort
 from .bundle import BundleParams, bundle_adjust
-from .lens import undistort
 from .observations import ImageFrame, Observations
 from .projective import ProjectiveParams, reconstruct_projective, reprojection_errors, triangulate_robust
 from .selfcalib import SelfCalibParams, self_calibrate, upgrade_for_focal
@@ -222,8 +222,8 @@ def _pinhole(observations: Observations, image_size, params: CalibrationParams, 
 
 def _with_radial_distortion(observations: Observations, image_size, params: CalibrationParams,
                             suspect: np.ndarray) -> Calibration:
-    """A pinhole calibration, then a bundle adjustment from it over its inliers (the
-    trusted tracks') with the distortion free, then the pinhole calibration again on the
+    """A pinhole calibration, then a bundle adjustment from it over its inliers with the
+    distortion free, then the pinhole calibration again on the
     sightings undistorted by what that found. Its K differs a little from the one the
     distortion was found with; the centre held, the distortion is the same with
     k1 (f/f')², k2 (f/f')⁴ for the new focal length f'. The pinhole stays, the reason in
@@ -238,8 +238,7 @@ def _with_radial_distortion(observations: Observations, image_size, params: Cali
         return _without_lens(first, f"{first.report.n_held_out} tracks of the lips and jaw moved with the face: "
                                     "a lens's distortion cannot be told from that motion")
     frame = ImageFrame.of(image_size)
-    trusted = first.inliers & ~suspect[observations.track] if first.report.n_held_out else first.inliers
-    normalised = observations.with_xy(frame.normalise(observations.xy)).select(trusted)
+    normalised = observations.with_xy(frame.normalise(observations.xy)).select(first.inliers)  # no track held out
     lens = bundle_adjust(np.linalg.inv(frame.matrix) @ first.K, first.R, first.t, first.points, normalised,
                          first.report.reference_pair[0], frame.scale,
                          replace(params.bundle, radial_terms=params.radial_terms, hold_focal=params.focal_given))
@@ -253,6 +252,17 @@ def _with_radial_distortion(observations: Observations, image_size, params: Cali
     std = tuple(float(v) for v in np.nan_to_num(lens.distortion_std, nan=0.0) * scale)
     return replace(second, distortion=tuple(float(v) for v in lens.distortion * scale),
                    report=replace(second.report, distortion_std=std))
+
+
+def check_known_focal(focal_px, fov_deg, names: tuple[str, str] = ("focal_px", "fov_deg")) -> None:
+    """InputError naming the setting (`names`) when a known focal length is not a positive
+    number of pixels, a field of view not within 5-150°, or both are given."""
+    if focal_px is not None and not (isinstance(focal_px, (int, float)) and focal_px > 0):
+        raise InputError(names[0], f"must be a positive number of pixels, got {focal_px!r}")
+    if fov_deg is not None and not (isinstance(fov_deg, (int, float)) and 5 <= fov_deg <= 150):
+        raise InputError(names[1], f"must be between 5 and 150 degrees, got {fov_deg!r}")
+    if focal_px is not None and fov_deg is not None:
+        raise InputError(names[1], "give the focal length or the field of view, not both")
 
 
 def _without_lens(calibration: Calibration, reason: str) -> Calibration:
