@@ -452,25 +452,35 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
     design = _GaussNewtonDesign(grid, weights)
     seen = np.isfinite(positions[:, :, 0])
     seeded_in = [np.flatnonzero((seeds == s) & seen[:, s]) for s in range(n_views)]
+    # each track's patch in its seed view, sampled once for all the views it is seen in
+    templates = np.empty((len(positions), len(grid)), np.float32)
+    for s, tracks in enumerate(seeded_in):
+        if len(tracks):
+            templates[tracks] = _patches(images[s], positions[tracks, s], grid, half)
 
     def measure_in(u: int) -> None:
         # view u as (h, w, 3) float32: grey, d/dx, d/dy, so that one remap samples all
         # three; one view at a time a thread, so that memory does not grow with the views
         g = np.float32(images[u])
         stack = cv2.merge([g, cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8, cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8])
+        tracks, maps = [], []
         for s in range(n_views):
             both = seeded_in[s][seen[seeded_in[s], u]]
             if u == s or len(both) == 0:
                 continue
             pool = np.flatnonzero(seen[:, s] & seen[:, u])
-            A = _local_affine(positions[pool, s], positions[pool, u], positions[both, s], params.refine_neighbours)
-            template = _patches(images[s], positions[both, s], grid, half)
-            xu, ncc = positions[both, u].copy(), np.empty(len(both))
-            for chunk in np.array_split(np.arange(len(both)), -(-len(both) // REFINE_CHUNK)):
-                xu[chunk], ncc[chunk] = _fitted(stack, template[chunk], xu[chunk], A[chunk], grid, design,
-                                                params.refine_iterations)
-            good = (np.linalg.norm(xu - positions[both, u], axis=1) <= params.max_refine_px * scale) & (ncc >= params.min_ncc)
-            out[both, u] = np.where(good[:, None], xu, np.nan)
+            tracks.append(both)
+            maps.append(_local_affine(positions[pool, s], positions[pool, u], positions[both, s], params.refine_neighbours))
+        if not tracks:
+            return
+        # the sightings of every seed view fitted together, in chunks that fill the cache
+        tracks, A = np.concatenate(tracks), np.concatenate(maps)
+        xu, ncc = positions[tracks, u].copy(), np.empty(len(tracks))
+        for chunk in np.array_split(np.arange(len(tracks)), -(-len(tracks) // REFINE_CHUNK)):
+            xu[chunk], ncc[chunk] = _fitted(stack, templates[tracks[chunk]], xu[chunk], A[chunk], grid, design,
+                                            params.refine_iterations)
+        good = (np.linalg.norm(xu - positions[tracks, u], axis=1) <= params.max_refine_px * scale) & (ncc >= params.min_ncc)
+        out[tracks, u] = np.where(good[:, None], xu, np.nan)
 
     in_parallel(measure_in, range(n_views))  # each view's sightings are its own column of `out`
     return out
@@ -519,7 +529,7 @@ def _warped(grid: np.ndarray, x: np.ndarray, A: np.ndarray) -> np.ndarray:
 def _patches(image: np.ndarray, centres: np.ndarray, grid: np.ndarray, half: int) -> np.ndarray:
     """(n, k) float32 samples of a uint8 `image` (h, w) at the offsets `grid` (k, 2), all
     within `half` pixels, about `centres` (n, 2): only the box they cover is converted to
-    float32 (a seed view's patches are sampled once for every other view)."""
+    float32."""
     h, w = image.shape[:2]
     x0, y0 = np.clip(np.floor(centres.min(axis=0)).astype(int) - half - 2, 0, (w - 1, h - 1))
     x1, y1 = np.clip(np.ceil(centres.max(axis=0)).astype(int) + half + 3, 1, (w, h))
