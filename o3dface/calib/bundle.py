@@ -255,13 +255,13 @@ class _NormalEquations:
         # ∂p/∂uv = f (factor I + 2 (k1 + 2 k2 r²) uv uvᵀ); a pinhole: f I
         slope = 2 * (state.k[0] + 2 * state.k[1] * r2)
         dY = f * (factor[:, None, None] * dY + (slope[:, None] * uv)[:, :, None] * np.einsum("ki,kij->kj", uv, dY)[:, None, :])
-        RX = np.einsum("kij,kj->ki", R[obs.view], state.points[obs.track])
+        RX = Y - state.t[obs.view]
         intrinsic = [(factor[:, None] * uv)[:, :, None]]   # ∂p/∂f
         if free.intrinsics.principal_point:
             intrinsic.append(np.broadcast_to(np.eye(2), (k, 2, 2)))  # ∂p/∂(x0, y0)
         for power in range(1, free.intrinsics.radial_terms + 1):  # ∂p/∂k1 = f r² uv, ∂p/∂k2 = f r⁴ uv
             intrinsic.append((f * r2 ** power)[:, None, None] * uv[:, :, None])
-        pose = np.concatenate([-dY @ _skew(RX), dY], axis=2)  # ∂p/∂(dω, dt): ∂Y/∂dω = -[R X]x
+        pose = np.concatenate([np.cross(RX[:, None, :], dY), dY], axis=2)  # ∂p/∂(dω, dt): ∂Y/∂dω = -[R X]x
         values = np.concatenate([*intrinsic, pose], axis=2)  # (k, 2, q)
         # each view's q columns among all camera parameters (the intrinsics are shared)
         self.columns = np.concatenate([np.broadcast_to(np.arange(free.n_intrinsic), (len(R), free.n_intrinsic)),
@@ -273,17 +273,19 @@ class _NormalEquations:
             U[np.ix_(columns, columns)] += J.T @ J
             gc[columns] += J.T @ r[in_view].ravel()
         self.U, self.gc = U[np.ix_(free.index, free.index)], gc[free.index]
-        Jp = dY @ R[obs.view]                              # (k, 2, 3)
-        JpT = np.swapaxes(Jp, 1, 2)
-        self.B = JpT @ values                              # (k, 3, q): W's block of each sighting, transposed
+        Jp = np.empty_like(dY)                             # (k, 2, 3) = ∂p/∂Y R, one matrix product a view
+        for rotation, in_view in zip(R, sightings.by_view):
+            Jp[in_view] = (dY[in_view].reshape(-1, 3) @ rotation).reshape(-1, 2, 3)
+        self.B = np.swapaxes(Jp, 1, 2) @ values            # (k, 3, q): W's block of each sighting, transposed
         q = self.B.shape[2]
         self.grouped_B = []  # (G, 3, L q) a group: its points' blocks in its views' columns, zero where unseen
         for group in sightings.groups:
             layout = np.zeros((len(group.points), 3, group.views, q))
             layout[group.rank, :, group.offset] = self.B[group.sightings]
             self.grouped_B.append(layout.reshape(len(group.points), 3, group.views * q))
-        self.V = sightings.sum_by_point(JpT @ Jp)
-        self.gp = sightings.sum_by_point((JpT @ r[:, :, None])[..., 0])
+        # JpᵀJp and Jpᵀr as sums over the two image rows (numpy's stacked 3 x 2 products are slower)
+        self.V = sightings.sum_by_point(Jp[:, 0, :, None] * Jp[:, 0, None, :] + Jp[:, 1, :, None] * Jp[:, 1, None, :])
+        self.gp = sightings.sum_by_point(Jp[:, 0] * r[:, :1] + Jp[:, 1] * r[:, 1:])
         self.obs, self.free, self.sightings = obs, free, sightings
 
     def solve(self, damping: float) -> tuple[np.ndarray, np.ndarray]:
@@ -337,13 +339,6 @@ def _runs(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The start of each run of equal `values` (sorted) and its value."""
     starts = np.flatnonzero(np.r_[True, values[1:] != values[:-1]]) if len(values) else np.zeros(0, np.int64)
     return starts, values[starts]
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(k, 3) -> (k, 3, 3) cross-product matrices [v]x."""
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    return S - np.swapaxes(S, -1, -2)
 
 
 def _block_inverse(blocks: np.ndarray) -> np.ndarray:
