@@ -361,8 +361,8 @@ def _resection_rows(X: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 def _project_errors(P: np.ndarray, X: np.ndarray, x: np.ndarray) -> np.ndarray:
     """(t, c) image distances for t cameras P (t,3,4)."""
-    proj = np.einsum("tij,cj->tci", P, X)
-    err = np.linalg.norm(proj[..., :2] / proj[..., 2:] - x, axis=2)
+    proj = (P.reshape(-1, 4) @ X.T).reshape(len(P), 3, len(X))  # one matrix product for every camera
+    err = np.hypot(proj[:, 0] / proj[:, 2] - x[:, 0], proj[:, 1] / proj[:, 2] - x[:, 1])
     return np.where(np.isfinite(err), err, np.inf)
 
 
