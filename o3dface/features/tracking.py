@@ -451,12 +451,13 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
     weights = np.exp(-0.5 * (grid ** 2).sum(axis=1) / sigma ** 2)
     design = _GaussNewtonDesign(grid, weights)
     seen = np.isfinite(positions[:, :, 0])
-    seeded_in = [np.flatnonzero((seeds == s) & seen[:, s]) for s in range(n_views)]
-    # each track's patch in its seed view, sampled once for all the views it is seen in
-    templates = np.empty((len(positions), len(grid)), np.float32)
-    for s, tracks in enumerate(seeded_in):
-        if len(tracks):
-            templates[tracks] = _patches(images[s], positions[tracks, s], grid, half)
+    # the tracks seeded in each view and seen in another: each one's patch in its seed
+    # view is sampled once (row[track] in `templates`) for all the views it is seen in
+    seeded_in = [np.flatnonzero((seeds == s) & seen[:, s] & (seen.sum(axis=1) >= 2)) for s in range(n_views)]
+    row = np.zeros(len(positions), np.int64)
+    row[np.concatenate(seeded_in)] = np.arange(sum(map(len, seeded_in)))
+    templates = np.concatenate([_patches(images[s], positions[tracks, s], grid, half) if len(tracks)
+                                else np.empty((0, len(grid)), np.float32) for s, tracks in enumerate(seeded_in)])
 
     def measure_in(u: int) -> None:
         # view u as (h, w, 3) float32: grey, d/dx, d/dy, so that one remap samples all
@@ -477,7 +478,7 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
         tracks, A = np.concatenate(tracks), np.concatenate(maps)
         xu, ncc = positions[tracks, u].copy(), np.empty(len(tracks))
         for chunk in np.array_split(np.arange(len(tracks)), -(-len(tracks) // REFINE_CHUNK)):
-            xu[chunk], ncc[chunk] = _fitted(stack, templates[tracks[chunk]], xu[chunk], A[chunk], grid, design,
+            xu[chunk], ncc[chunk] = _fitted(stack, templates[row[tracks[chunk]]], xu[chunk], A[chunk], grid, design,
                                             params.refine_iterations)
         good = (np.linalg.norm(xu - positions[tracks, u], axis=1) <= params.max_refine_px * scale) & (ncc >= params.min_ncc)
         out[tracks, u] = np.where(good[:, None], xu, np.nan)
