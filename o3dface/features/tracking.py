@@ -453,7 +453,8 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
     seen = np.isfinite(positions[:, :, 0])
     # the tracks seeded in each view and seen in another: each one's patch in its seed
     # view is sampled once (row[track] in `templates`) for all the views it is seen in
-    seeded_in = [np.flatnonzero((seeds == s) & seen[:, s] & (seen.sum(axis=1) >= 2)) for s in range(n_views)]
+    twice = seen.sum(axis=1) >= 2
+    seeded_in = [np.flatnonzero((seeds == s) & seen[:, s] & twice) for s in range(n_views)]
     row = np.zeros(len(positions), np.int64)
     row[np.concatenate(seeded_in)] = np.arange(sum(map(len, seeded_in)))
     templates = np.concatenate([_patches(images[s], positions[tracks, s], grid, half) if len(tracks)
