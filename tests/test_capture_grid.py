@@ -2,7 +2,10 @@
 standard one reconstruct, every clicked label among the S1 points, the model close to the
 scan. Small images (768x768) and the coarse generic head keep it quick; the bounds are
 the grid's goals for the harder captures, with room for the smaller images. Also the
-grid's split of the error between the surface the views see and the surface they do not."""
+grid's split of the error between the surface the views see and the surface they do not,
+and small images tracked enlarged."""
+from dataclasses import replace
+
 import numpy as np
 import open3d as o3d
 import pytest
@@ -56,6 +59,21 @@ def test_the_model_lies_on_the_scan_and_the_focal_length_is_found(run):
     rms = camera_aligned_face_errors(result.mesh, result.cameras, truth, read_mesh(folder / "scan.ply"),
                                      read_landmarks(folder / "landmarks.json"), samples=50_000)["rms"]
     assert rms < 0.02
+
+
+def test_small_images_are_tracked_enlarged(tmp_path):
+    """At 640x480 the tracker, its sizes scaled down with the image, lost the focal length
+    by per cents on ICT heads (ict:101 3.2 %); tracked at twice the size (`min_side_px`),
+    within 1 % (the grid's 21 heads at 640x480: median 0.57 -> 0.29 %, max 4.39 -> 1.78 %)."""
+    make_dataset(load_subject("ict:101"), tmp_path, SynthParams(views=9, yaw_deg=40.0, noise_px=0.5, size=(640, 480)))
+    truth = read_cameras(tmp_path / "cameras.json")
+    errors = {}
+    for side in (0, 768):
+        tracking = replace(PARAMS.features.tracking, min_side_px=side)
+        params = replace(PARAMS, features=replace(PARAMS.features, tracking=tracking))
+        result = reconstruct(tmp_path / "images", tmp_path / "features.json", params=params, progress=lambda m: None)
+        errors[side] = abs(result.cameras.K[0, 0] / truth.K[0, 0] - 1)
+    assert errors[768] < 0.01 and errors[768] < errors[0] / 2  # measured 0.32 % against 3.18 %
 
 
 @pytest.fixture(scope="module")

@@ -22,7 +22,7 @@ and scaled with max(w, h) / 1024 (`scale`).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from typing import Iterable
 
@@ -89,7 +89,12 @@ class TrackingParams:
     -> 0.0056 -> 0.0044). Over the grid's 21 heads (plain, 9 views), held -> scaled:
     2048² RMS median 0.0043 -> 0.0042, 10 heads better by more than 0.0005, none worse;
     768² 0.0044 -> 0.0041; 640x480 0.0088 -> 0.0093, max 0.0201 -> 0.0171 (the distance
-    scaled down as well: 0.0092, max 0.0210)."""
+    scaled down as well: 0.0092, max 0.0210). min_side_px: images whose longer side is
+    shorter are tracked enlarged (bilinear) by the smallest whole factor that reaches it,
+    the positions mapped back: at 640x480 the same tracker, its sizes scaled down, lost
+    the focal length by per cents (ict:115 and ict:118 4.4 %, ict:101 3.2 %; twice the
+    size: 0.9-1.0 %, 0.6 % on ict:112 from 1.5 %), while at 768² twice the size gained
+    little (RMS 0.0003-0.0009 on four heads) for four times the tracking's time."""
     max_corners: int = 4000
     quality: float = 1e-4
     min_distance_px: float = 4.0
@@ -113,15 +118,16 @@ class TrackingParams:
     contrast_px: float = 8.0
     presmooth_px: float = 1.0
     static_px: float = 2.0
+    min_side_px: int = 768
 
     def check(self) -> None:
-        if (self.max_corners < 1 or self.window_px < 5 or self.levels < 0 or self.patch_px < 3
+        if (self.max_corners < 1 or self.window_px < 5 or self.levels < 0 or self.patch_px < 3 or self.min_side_px < 0
                 or self.neighbours < 2 or self.refine_neighbours < 3 or self.refine_iterations < 1 or min(
                     self.max_back_px, self.band_px, self.min_distance_px, self.weight_sigma, self.max_refine_px,
                     self.contrast_px, self.presmooth_px, self.static_px) <= 0):
             raise InputError("TrackingParams", "max_corners >= 1, window_px >= 5, levels >= 0, "
                                                "patch_px >= 3, neighbours >= 2, refine_neighbours >= 3, "
-                                               "refine_iterations >= 1 and positive distances are required")
+                                               "refine_iterations >= 1, min_side_px >= 0 and positive distances are required")
 
 
 @dataclass(frozen=True)
@@ -149,6 +155,12 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
     from the middle outwards: each seeds the corners not already near a track's sighting
     there and follows them towards both ends of the turn."""
     params.check()
+    factor = -(-params.min_side_px // max(grey[0].shape)) if grey else 1
+    if factor > 1:  # tracked enlarged; pixel centres: x' + 0.5 = factor (x + 0.5)
+        large = [cv2.resize(g, None, fx=factor, fy=factor, interpolation=cv2.INTER_LINEAR) for g in grey]
+        clicks = [{label: (np.asarray(xy, float) + 0.5) * factor - 0.5 for label, xy in view.items()} for view in s1_xy]
+        positions, report = track_points(large, clicks, replace(params, min_side_px=0), scale=scale * factor)
+        return (positions + 0.5) / factor - 0.5, report
     n = len(grey)
 
     def prepare(view: int):
