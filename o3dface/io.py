@@ -204,6 +204,12 @@ def jsonable(value):
 
 
 # ---------------------------------------------------------------- images
+def resized_pixels(xy, scale) -> np.ndarray:
+    """Pixel positions (..., 2) in an image, pixel centres at integers (DESIGN.md), as
+    positions in that image resized by `scale` (a number, or (sx, sy))."""
+    return (np.asarray(xy, float) + 0.5) * scale - 0.5
+
+
 def read_image(path: str | Path) -> np.ndarray:
     """An image file -> (h, w, 3) uint8 RGB."""
     path = Path(path)

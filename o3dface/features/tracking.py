@@ -22,6 +22,7 @@ and scaled with max(w, h) / 1024 (`scale`).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from functools import partial
 from typing import Iterable
@@ -31,6 +32,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
+from ..io import resized_pixels
 from ..parallel import in_parallel
 
 
@@ -153,14 +155,15 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
     is not seen, every track seen in two views or more, strongest corner first (its Harris
     response relative to its view's strongest), and the report. Views are seeded
     from the middle outwards: each seeds the corners not already near a track's sighting
-    there and follows them towards both ends of the turn."""
+    there and follows them towards both ends of the turn. Images smaller than
+    `params.min_side_px` are tracked enlarged, the positions given in the images' pixels."""
     params.check()
-    factor = -(-params.min_side_px // max(grey[0].shape)) if grey else 1
-    if factor > 1:  # tracked enlarged; pixel centres: x' + 0.5 = factor (x + 0.5)
+    factor = math.ceil(params.min_side_px / max(grey[0].shape)) if grey else 1
+    if factor > 1:
         large = [cv2.resize(g, None, fx=factor, fy=factor, interpolation=cv2.INTER_LINEAR) for g in grey]
-        clicks = [{label: (np.asarray(xy, float) + 0.5) * factor - 0.5 for label, xy in view.items()} for view in s1_xy]
+        clicks = [{label: resized_pixels(xy, factor) for label, xy in view.items()} for view in s1_xy]
         positions, report = track_points(large, clicks, replace(params, min_side_px=0), scale=scale * factor)
-        return (positions + 0.5) / factor - 0.5, report
+        return resized_pixels(positions, 1 / factor), report
     n = len(grey)
 
     def prepare(view: int):
@@ -467,10 +470,10 @@ def _refine_to_seed(positions, seeds, images, params: TrackingParams, scale: flo
     # view is sampled once (row[track] in `templates`) for all the views it is seen in
     twice = seen.sum(axis=1) >= 2
     seeded_in = [np.flatnonzero((seeds == s) & seen[:, s] & twice) for s in range(n_views)]
+    templates = np.concatenate([np.empty((0, len(grid)), np.float32)] + [
+        _patches(images[s], positions[tracks, s], grid, half) for s, tracks in enumerate(seeded_in) if len(tracks)])
     row = np.zeros(len(positions), np.int64)
-    row[np.concatenate(seeded_in)] = np.arange(sum(map(len, seeded_in)))
-    templates = np.concatenate([_patches(images[s], positions[tracks, s], grid, half) if len(tracks)
-                                else np.empty((0, len(grid)), np.float32) for s, tracks in enumerate(seeded_in)])
+    row[np.concatenate(seeded_in)] = np.arange(len(templates))
 
     def measure_in(u: int) -> None:
         # view u as (h, w, 3) float32: grey, d/dx, d/dy, so that one remap samples all

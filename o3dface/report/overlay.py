@@ -15,7 +15,7 @@ import numpy as np
 import open3d as o3d
 
 from ..errors import InputError
-from ..io import Cameras
+from ..io import Cameras, resized_pixels
 from ..raycasting import mesh_scene
 from ..render import camera_rays
 
@@ -67,15 +67,11 @@ def overlay(scene: o3d.t.geometry.RaycastingScene, cameras: Cameras, view: str, 
     small = (max(1, round(w * scale)), max(1, round(h * scale)))
     image = cv2.resize(photo, small, interpolation=cv2.INTER_AREA) if scale < 1.0 else photo.copy()
     pose = cameras.views[view]
-
-    def to_small(xy):  # pixel centres at integers in both images
-        return (np.asarray(xy, float) + 0.5) * scale - 0.5
-
-    outline = [to_small(c) for c in silhouette_contours(scene, cameras, view, small)]
+    outline = [resized_pixels(c, scale) for c in silhouette_contours(scene, cameras, view, small)]
     cv2.polylines(image, [np.rint(c * 16).astype(np.int32) for c in outline], True, OUTLINE, 1, cv2.LINE_AA, shift=4)
     projected = cameras.project(view, np.asarray(s1, float).reshape(-1, 3))
-    _circles(image, to_small(projected), 4.0, REPROJECTED)
-    _crosses(image, to_small(measured), 4.0, MEASURED)
+    _circles(image, resized_pixels(projected, scale), 4.0, REPROJECTED)
+    _crosses(image, resized_pixels(measured, scale), 4.0, MEASURED)
     error = np.linalg.norm(projected[index] - measured, axis=1) if len(index) else np.zeros(0)
     rms = float(np.sqrt(np.mean(error ** 2))) if len(error) else float("nan")
     return Overlay(view, jpeg(image, max(small), params.jpeg_quality), rms, small)
@@ -89,11 +85,11 @@ def silhouette_contours(scene: o3d.t.geometry.RaycastingScene, cameras: Cameras,
     scale = np.array([size[0] / cameras.size[0], size[1] / cameras.size[1]])
     K = cameras.K.copy()
     K[:2] *= scale[:, None]
-    K[:2, 2] = scale * (cameras.K[:2, 2] + 0.5) - 0.5  # the grid's pixel centres at integers
+    K[:2, 2] = resized_pixels(cameras.K[:2, 2], scale)  # the grid's pixel centres at integers
     pose = cameras.views[view]
     hit = np.isfinite(scene.cast_rays(camera_rays(K, pose.R, pose.t, size, cameras.distortion))["t_hit"].numpy())
     contours, _ = cv2.findContours(hit.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    return [(c.reshape(-1, 2) + 0.5) / scale - 0.5 for c in contours]
+    return [resized_pixels(c.reshape(-1, 2), 1 / scale) for c in contours]
 
 
 def _circles(image: np.ndarray, centres: np.ndarray, radius: float, colour) -> None:
