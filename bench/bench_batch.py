@@ -6,13 +6,16 @@ otherwise), then by `run_batch` on a LocalCluster of 2 workers with 1 thread eac
 (OpenMP, BLAS and OpenCV held to 1), then by `run_batch` again over the finished batch
 (every subject skipped). Then the same comparison as a user runs it, whole processes with
 their start-up: `o3dface reconstruct` once a subject, one after the other, against one
-`o3dface batch --workers 2`. Also: a LocalCluster's start-up and the scheduling cost of
-one task (500 empty ones). The datasets are kept in bench/out/batch/ for re-runs.
+`o3dface batch --workers 2`, in `ROUNDS` rounds that alternate which goes first (this
+machine's speed drifts by 10-15 % between runs minutes apart: one pair is not a result),
+each round's ratio and their median. Also: a LocalCluster's start-up and the scheduling
+cost of one task (500 empty ones). The datasets are kept in bench/out/batch/ for re-runs.
 """
 from __future__ import annotations
 
 import os
 import resource
+import statistics
 import shutil
 import subprocess
 import sys
@@ -27,6 +30,7 @@ from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 TITLE = "Batch: 8 ICT subjects, 768x768, serial vs LocalCluster(2 workers x 1 thread)"
 # the eight identities of the first measurement, kept so that rounds compare
 SEEDS = [int(s) for s in os.environ.get("O3DFACE_BENCH_BATCH_SEEDS", "1 2 4 6 7 8 9 10").split()]
+ROUNDS = int(os.environ.get("O3DFACE_BENCH_BATCH_ROUNDS", "3"))
 HERE = Path(__file__).resolve().parent / "out" / "batch"
 
 
@@ -35,7 +39,7 @@ def run() -> list[dict]:
     manifest = _datasets(SEEDS)
     threads = (f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, OpenCV {cv2.getNumThreads()} "
                f"threads, {os.cpu_count()} CPUs")
-    for folder in ("serial", "batch", "cli_serial", "cli_batch"):
+    for folder in ("serial", "batch"):
         shutil.rmtree(HERE / folder, ignore_errors=True)
     loads = [os.getloadavg()[0]]
     serial = _serial(manifest, HERE / "serial")
@@ -43,8 +47,7 @@ def run() -> list[dict]:
     first = run_batch(manifest, HERE / "batch", BatchParams(workers=2, threads_per_worker=1), progress=lambda m: None)
     loads.append(os.getloadavg()[0])
     again = run_batch(manifest, HERE / "batch", BatchParams(workers=2, threads_per_worker=1), progress=lambda m: None)
-    cli_serial = _cli_serial(SEEDS, HERE / "cli_serial")
-    cli_batch = _cli(["batch", str(manifest), "--out", str(HERE / "cli_batch"), "--workers", "2"])
+    rounds = [_cli_round(manifest, first_serial=k % 2 == 0) for k in range(ROUNDS)]
     failed = sum(r["status"] == "failed" for r in first.records)
     assert failed == serial["failed"] and all(r["status"] in ("skipped", "failed") for r in again.records)
     tasks = sum(r["seconds"] for r in first.records)
@@ -54,6 +57,19 @@ def run() -> list[dict]:
     row = lambda case, seconds, **extra: {"case": case, "seconds": seconds, "per_subject_s": seconds / n,
                                           **{k: extra.get(k) for k in ("vs_serial", "cpu_per_subject_s",
                                                                       "cores_used", "load_before", "note")}}
+    ratios = [serial_run["seconds"] / batch_run["seconds"] for serial_run, batch_run in rounds]
+    as_processes = [
+        line
+        for k, (serial_run, batch_run) in enumerate(rounds, 1)
+        for line in (
+            row(f"round {k}: 8 x `o3dface reconstruct` processes", serial_run["seconds"], vs_serial=1.0,
+                cpu_per_subject_s=serial_run["cpu"] / n, cores_used=serial_run["cpu"] / serial_run["seconds"],
+                note=f"one after the other, start-up included; {serial_run['failed']} failed; "
+                     f"{'first' if k % 2 else 'second'} in the round"),
+            row(f"round {k}: `o3dface batch --workers 2` process", batch_run["seconds"],
+                vs_serial=serial_run["seconds"] / batch_run["seconds"], cpu_per_subject_s=batch_run["cpu"] / n,
+                cores_used=batch_run["cpu"] / batch_run["seconds"],
+                note=f"start-up, cluster and summary included; exit {batch_run['returncode']}"))]
     return [
         row("serial, one process", serial["seconds"], vs_serial=1.0, cpu_per_subject_s=serial["cpu"] / n,
             cores_used=serial["cpu"] / serial["seconds"], load_before=loads[0], note=threads),
@@ -63,13 +79,10 @@ def run() -> list[dict]:
                  f"{(2 * first.seconds - tasks) / n:.2f} s (2 x wall - sum of tasks, / subjects)"),
         row("batch again (all finished)", again.seconds, vs_serial=serial["seconds"] / again.seconds,
             load_before=loads[2], note=f"{100 * again.seconds / first.seconds:.2f} % of the first batch"),
-        row("8 x `o3dface reconstruct` processes", cli_serial["seconds"], vs_serial=1.0,
-            cpu_per_subject_s=cli_serial["cpu"] / n, cores_used=cli_serial["cpu"] / cli_serial["seconds"],
-            note=f"one after the other, start-up included; {cli_serial['failed']} failed"),
-        row("`o3dface batch --workers 2` process", cli_batch["seconds"],
-            vs_serial=cli_serial["seconds"] / cli_batch["seconds"], cpu_per_subject_s=cli_batch["cpu"] / n,
-            cores_used=cli_batch["cpu"] / cli_batch["seconds"],
-            note=f"start-up, cluster and summary included; exit {cli_batch['returncode']}"),
+        *as_processes,
+        row(f"processes, median of {len(rounds)} rounds", statistics.median(b["seconds"] for _, b in rounds),
+            vs_serial=statistics.median(ratios),
+            note=f"batch against serial processes, per round {', '.join(f'{r:.2f}' for r in ratios)}x"),
         row("LocalCluster(2) start-up", start_up, note="cluster and client, no task"),
         row("one empty task", per_task, note="500 tasks on 2 workers, per task"),
     ]
@@ -113,6 +126,19 @@ def _cli(arguments: list[str]) -> dict:
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
     return {"seconds": seconds, "cpu": cpu, "returncode": done.returncode}
+
+
+def _cli_round(manifest: Path, first_serial: bool) -> tuple[dict, dict]:
+    """One round of the user's comparison, into fresh folders: (the serial processes, the batch process)."""
+    for folder in ("cli_serial", "cli_batch"):
+        shutil.rmtree(HERE / folder, ignore_errors=True)
+    serial = lambda: _cli_serial(SEEDS, HERE / "cli_serial")
+    batch = lambda: _cli(["batch", str(manifest), "--out", str(HERE / "cli_batch"), "--workers", "2"])
+    if first_serial:
+        done_serial = serial()
+        return done_serial, batch()
+    done_batch = batch()
+    return serial(), done_batch
 
 
 def _cli_serial(seeds: list[int], out: Path) -> dict:
