@@ -112,6 +112,8 @@ def add_reconstruct(commands) -> None:
     p.add_argument("--generic", default="dense", help="generic head: coarse, dense or a mesh path (default: dense)")
     p.add_argument("--out", required=True, type=Path, help="output folder (not inside DIR)")
     p.add_argument("--resume", action="store_true", help="reuse the stages a previous run into --out finished")
+    p.add_argument("--no-mouth-interior", dest="mouth_interior", action="store_false",
+                   help="leave out the inside of the mouth behind the lips (a face surface only)")
     add_focal_options(p)
     p.set_defaults(run=run_reconstruct)
 
@@ -146,7 +148,8 @@ def run_reconstruct(args) -> int:
     from dataclasses import replace
     from .pipeline import ReconstructParams
     defaults = ReconstructParams()
-    params = replace(defaults, calibration=calibration_params(args, defaults.calibration))
+    params = replace(defaults, calibration=calibration_params(args, defaults.calibration),
+                     mouth_interior=args.mouth_interior)
     written = _reconstruct(args.dir, features, args.generic, args.out, args.resume, params)
     for path in written.values():
         print(f"wrote {path}")

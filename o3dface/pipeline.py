@@ -26,6 +26,7 @@ from .calib.observations import Observations
 from .errors import DegenerateInputError, InputError
 from .features.points import MatchParams, TrackParams, Tracks, build_tracks
 from .filters.deform import DeformParams, deform
+from .filters.mouth import add_mouth_interior, load_mouth_interior
 from .filters.quality import make_mesh
 from .head import load_generic
 from .io import IMAGE_SUFFIXES, Cameras, Features, View, exif_focal_px, image_files, read_features, read_images
@@ -52,7 +53,9 @@ class ReconstructParams:
     triangulated from the calibrated cameras (`calib.labelled`). With S2 matched
     (`features.s2 = "match"`), the corners are sought in the S1 hull grown by 0.45 (up
     onto the forehead and out to the face's sides) down to 3e-4 x the strongest
-    response (low-texture skin); S2 tracking's own defaults reach further."""
+    response (low-texture skin); S2 tracking's own defaults reach further. mouth_interior: the deformed
+    head gets the inside of the mouth behind its lips (`filters.mouth`), which no view
+    shows and a scan of a parted mouth has."""
     generic: str = "dense"
     features: TrackParams = field(default_factory=lambda: TrackParams(
         matches=MatchParams(margin=0.45, quality=0.0003)))
@@ -62,6 +65,7 @@ class ReconstructParams:
     max_point_error_px: float = 2.0
     min_s2_angle_deg: float = 5.0
     labelled: LabelledParams = LabelledParams()
+    mouth_interior: bool = True
 
 
 @dataclass
@@ -120,9 +124,9 @@ def reconstruct(images, features, generic: str | None = None, *,
     s1, s2, sightings = _points(calibration, tracks, _size(photos), params)
     s1, placed = _detected_on_surface(s1, s2, cameras, clicks)
     deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px, params.min_s2_angle_deg,
-                                   params.labelled),
-                   lambda: _deform(generic_head, s1, s2, params.deform), _describe_deformation)
-    vertices, triangles, deform_report = deformed
+                                   params.labelled, params.mouth_interior),
+                   lambda: _deform(generic_head, s1, s2, params.deform, params.mouth_interior), _describe_deformation)
+    vertices, triangles, deform_report, mouth = deformed
     mesh = make_mesh(vertices, triangles)
     textured, texture_report = run("texture", (params.texture,),
                                    lambda: _texture(mesh, cameras, photos, deform_report.head_frame, params.texture),
@@ -132,7 +136,8 @@ def reconstruct(images, features, generic: str | None = None, *,
               "lens_distortion": calibration.distortion, "warnings": warnings,
               "s1_points": len(s1), "s1_on_surface": placed,
               "s2_points": len(s2),
-              "deformation": deform_report.summary(), "texture": texture_report}
+              "deformation": deform_report.summary(), "mouth_interior": mouth and vars(mouth),
+              "texture": texture_report}
     landmarks = {k: vertices[i] for k, i in deform_report.labels.items()}
     return Result(_textured_mesh(textured), cameras, s1, s2, landmarks, deform_report.head_frame, report,
                   sightings, photos)
@@ -220,10 +225,10 @@ def load_images(images) -> dict[str, np.ndarray]:
 
 
 def _describe_deformation(deformed) -> str:
-    vertices, _, report = deformed
+    vertices, _, report, mouth = deformed
     c = report.cavity
     return (f"{len(vertices)} vertices; S2: {c.moved} moved, {c.inserted} inserted, "
-            f"{c.n_points - c.moved - c.inserted} rejected")
+            f"{c.n_points - c.moved - c.inserted} rejected" + (f"; mouth interior {mouth.vertices} vertices" if mouth else ""))
 
 
 def _describe_tracks(tracks) -> str:
@@ -314,9 +319,14 @@ def triangulation_angles(points: np.ndarray, R: np.ndarray, t: np.ndarray, sight
     return angles
 
 
-def _deform(generic, s1, s2, params):
+def _deform(generic, s1, s2, params, mouth_interior: bool):
     mesh, report = deform(generic, s1, s2, params=params)
-    return np.asarray(mesh.vertices).copy(), np.asarray(mesh.triangles).copy(), report
+    mouth = None
+    if mouth_interior:
+        vertices = np.asarray(mesh.vertices)
+        mesh, mouth = add_mouth_interior(mesh, {label: vertices[i] for label, i in report.labels.items()},
+                                         load_mouth_interior())
+    return np.asarray(mesh.vertices).copy(), np.asarray(mesh.triangles).copy(), report, mouth
 
 
 def _texture(mesh, cameras, photos, head_frame, params):

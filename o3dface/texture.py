@@ -1,8 +1,9 @@
 """A view-independent cylindrical texture map from calibrated photographs
 (Section 4 of the paper, after Pighin et al. 1998).
 
-Each texel (angle around the head's vertical axis, height) is the surface point that a
-ray from the axis meets. Its colour blends the views that see it, weighted by how
+Each texel (angle around the head's vertical axis, height) is the outermost surface point
+on the ray from the axis (a ray cast inwards from outside the head: surfaces behind the
+visible one, the inside of the mouth, take the colour in front of them). Its colour blends the views that see it, weighted by how
 squarely each sees it (cosine between normal and viewing direction) and how far it lies
 from that view's silhouette; both weights fall smoothly to zero, so there is no seam
 where one view takes over from another. The silhouette is the head's as the photo shows
@@ -84,7 +85,8 @@ def cylindrical_texture(mesh: o3d.geometry.TriangleMesh, cameras: Cameras, image
     local = head_frame.inverse().apply(vertices)
     y_range = (local[:, 1].min(), local[:, 1].max())
     scene = mesh_scene(mesh)
-    texels, points, normals = _texel_points(scene, head_frame, y_range, params.size)
+    reach = 2.0 * head_frame.scale * float(np.hypot(local[:, 0], local[:, 2]).max())
+    texels, points, normals = _texel_points(scene, head_frame, y_range, reach, params.size)
     total = np.zeros((params.size * params.size, 3))
     weight = np.zeros(params.size * params.size)
     contribution = lambda name: _view_contribution(scene, cameras, name, images[name], points, normals, params)
@@ -108,9 +110,10 @@ def cylindrical_texture(mesh: o3d.geometry.TriangleMesh, cameras: Cameras, image
     return out, report
 
 
-def _texel_points(scene, head_frame: Similarity, y_range, size: int):
-    """Cast a ray outwards from the axis for every texel: the flat indices (k,) of the
-    texels whose ray hits the mesh, and the (k, 3) float32 points and normals hit, in the
+def _texel_points(scene, head_frame: Similarity, y_range, reach: float, size: int):
+    """Cast a ray for every texel from `reach` (mesh units, beyond the mesh) out from the
+    axis back towards it: the flat indices (k,) of the texels whose ray hits the mesh
+    before the axis, and the (k, 3) float32 points and normals hit, in the
     mesh frame (float32 as the ray casts take them: each view's arrays over them are the
     stage's largest). A ray's origin depends on its row alone and its direction on its
     column, so the rays are assembled in float32 by broadcasting (24 MB at 1024², where the
@@ -120,12 +123,13 @@ def _texel_points(scene, head_frame: Similarity, y_range, size: int):
     origin = head_frame.apply(np.outer(height, [0.0, 1.0, 0.0]))                       # (size, 3) per row
     direction = np.outer(np.sin(theta), head_frame.R[:, 0]) + np.outer(np.cos(theta), head_frame.R[:, 2])  # per column
     rays = np.empty((size, size, 6), np.float32)
-    rays[..., :3], rays[..., 3:] = origin[:, None, :], direction[None, :, :]
+    rays[..., :3] = origin[:, None, :] + reach * direction[None, :, :]
+    rays[..., 3:] = -direction[None, :, :]
     ans = scene.cast_rays(float_tensor(rays.reshape(-1, 6)))
     t_hit = ans["t_hit"].numpy()
-    texels = np.flatnonzero(np.isfinite(t_hit))
+    texels = np.flatnonzero(t_hit <= reach)  # a hit past the axis is the surface's far side
     row, column = np.divmod(texels, size)
-    points = (origin[row] + t_hit[texels, None].astype(float) * direction[column]).astype(np.float32)
+    points = (origin[row] + (reach - t_hit[texels, None].astype(float)) * direction[column]).astype(np.float32)
     return texels, points, ans["primitive_normals"].numpy()[texels]
 
 

@@ -323,6 +323,17 @@ frame: Y up, +Z out of the face, X to the subject's left.
 |---|---|---|---|---|---|
 {rows}
 
+## The inside of the mouth
+`mouth_interior.ply` (cm, the same frame) is the ICT head's inner lips and the front of
+its mouth cavity, the surfaces behind the lips that the generic heads close over:
+`filters.mouth.add_mouth_interior` appends it to a deformed head, placed by the
+similarity from the nine labels of `mouth_interior.json` (`landmarks_cm`, the dense
+head's) onto the head's. `scripts/build_mouth_interior.py` made it from
+`assets/ict/generic_neutral_face_headneck.obj`: the triangles in the mouth's box that a
+ray from the front does not meet first, remeshed isotropically (pymeshlab, 0.15 cm
+edges), those of radius-edge ratio above 1.9 dropped and the largest piece kept; its
+figures are in `mouth_interior.json`. Same source and licence as below.
+
 ## Source and licence
 Derived from the ICT Face Model (ICT-FaceKit) light generic neutral head, MIT licence,
 "Copyright (c) 2020 USC Institute for Creative Technologies" (`LICENSE_ICT_MIT.txt`).

@@ -94,6 +94,26 @@ def test_no_seam_between_views(textured):
     assert jumps < 12.0
 
 
+def test_a_surface_hidden_inside_takes_the_colour_in_front_of_it(textured):
+    """A smaller sphere inside the textured one (as the mouth's inside lies behind the
+    lips): the outer surface keeps its texture, the inner one takes the colour outside it."""
+    mesh, alone, _ = textured
+    inner = o3d.geometry.TriangleMesh.create_sphere(6.0, 30)
+    both = mesh + inner
+    cameras = orbit(np.linspace(-60, 60, 5))
+    out, _ = cylindrical_texture(both, cameras, photograph(both, cameras), Similarity.identity(),
+                                 TextureParams(size=256))
+    n = len(mesh.vertices)
+    colours, V = np.asarray(out.vertex_colors) * 255, np.asarray(both.vertices)
+    front = V[:n, 2] > 3.0
+    assert np.abs(colours[:n][front] - np.asarray(alone.vertex_colors)[front] * 255).max() < 1.0
+    inner_front = V[n:, 2] > 2.0
+    x, y, z = V[n:][inner_front].T  # the outer sphere's point on the same ray out from the axis
+    across = np.sqrt(100.0 - y ** 2) / np.hypot(x, z)
+    outside = np.stack([x * across, y, z * across], axis=1)
+    assert np.median(np.abs(colours[n:][inner_front] - colour_of(outside))) < 6.0
+
+
 def test_no_calibrated_image_is_an_input_error():
     mesh = o3d.geometry.TriangleMesh.create_sphere(10.0, 10)
     with pytest.raises(InputError, match="no image has a calibrated camera"):
