@@ -53,9 +53,9 @@ class ReconstructParams:
     triangulated from the calibrated cameras (`calib.labelled`). With S2 matched
     (`features.s2 = "match"`), the corners are sought in the S1 hull grown by 0.45 (up
     onto the forehead and out to the face's sides) down to 3e-4 x the strongest
-    response (low-texture skin); S2 tracking's own defaults reach further. mouth_interior: the deformed
-    head gets the inside of the mouth behind its lips (`filters.mouth`), which no view
-    shows and a scan of a parted mouth has."""
+    response (low-texture skin); S2 tracking's own defaults reach further.
+    mouth_interior: the deformed head gets the inside of the mouth behind its lips
+    (`filters.mouth`), which no view shows and a scan of a parted mouth has."""
     generic: str = "dense"
     features: TrackParams = field(default_factory=lambda: TrackParams(
         matches=MatchParams(margin=0.45, quality=0.0003)))
@@ -228,7 +228,8 @@ def _describe_deformation(deformed) -> str:
     vertices, _, report, mouth = deformed
     c = report.cavity
     return (f"{len(vertices)} vertices; S2: {c.moved} moved, {c.inserted} inserted, "
-            f"{c.n_points - c.moved - c.inserted} rejected" + (f"; mouth interior {mouth.vertices} vertices" if mouth else ""))
+            f"{c.n_points - c.moved - c.inserted} rejected"
+            + (f"; mouth interior {mouth.vertices} vertices" if mouth else ""))
 
 
 def _describe_tracks(tracks) -> str:

@@ -3,10 +3,11 @@
 
 Each texel (angle around the head's vertical axis, height) is the outermost surface point
 on the ray from the axis (a ray cast inwards from outside the head: surfaces behind the
-visible one, the inside of the mouth, take the colour in front of them). Its colour blends the views that see it, weighted by how
-squarely each sees it (cosine between normal and viewing direction) and how far it lies
-from that view's silhouette; both weights fall smoothly to zero, so there is no seam
-where one view takes over from another. The silhouette is the head's as the photo shows
+visible one, the inside of the mouth, take the colour in front of them). Its colour
+blends the views that see it, weighted by how squarely each sees it (cosine between
+normal and viewing direction) and how far it lies from that view's silhouette; both
+weights fall smoothly to zero, so there is no seam where one view takes over from
+another. The silhouette is the head's as the photo shows
 it as well as the mesh's: the photo's background (the colour of its border, and what
 joins the border in that colour) is cut away, so that where the mesh reaches past the
 photographed head (the top of the head, the ears, a model slightly too large) no texel
