@@ -38,7 +38,8 @@ def test_the_interior_follows_the_labels_by_their_similarity():
 
 def test_the_interior_is_hidden_behind_the_generic_lips():
     generic = load_generic("dense")
-    out, report = add_mouth_interior(generic.mesh, generic.landmark_positions(), load_mouth_interior())
+    labels = generic.landmark_positions()
+    out, report = add_mouth_interior(generic.mesh, labels, load_mouth_interior())
     inside = np.asarray(out.vertices)[len(generic.mesh.vertices):]
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(generic.mesh))
@@ -47,8 +48,8 @@ def test_the_interior_is_hidden_behind_the_generic_lips():
     lips = front - scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
     assert np.isfinite(lips).all()  # every inner vertex lies behind the face seen from the front
     assert np.quantile(lips - inside[:, 2], 0.95) > 0.1 and np.mean(inside[:, 2] < lips + 0.02) > 0.97
-    mouth = (generic.landmark_positions()["mouth_left"] + generic.landmark_positions()["mouth_right"]) / 2
-    width = np.linalg.norm(generic.landmark_positions()["mouth_left"] - generic.landmark_positions()["mouth_right"])
+    mouth = (labels["mouth_left"] + labels["mouth_right"]) / 2
+    width = np.linalg.norm(labels["mouth_left"] - labels["mouth_right"])
     assert np.abs(inside[:, 0] - mouth[0]).max() < 0.6 * width and np.abs(inside[:, 1] - mouth[1]).max() < 0.25 * width
 
 

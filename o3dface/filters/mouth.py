@@ -64,7 +64,7 @@ def add_mouth_interior(mesh: o3d.geometry.TriangleMesh, landmarks: Mapping[str, 
     `landmarks` (label -> (3,): the labels' positions on `mesh`; both mouth corners and
     at least `MIN_LABELS` in all). Without them, `mesh` itself and None: the mouth
     cannot be placed."""
-    shared = [label for label in LABELS if label in landmarks and label in interior.landmarks]
+    shared = [label for label in LABELS if label in landmarks]  # the interior holds all nine
     if len(shared) < MIN_LABELS or not {"mouth_left", "mouth_right"} <= set(shared):
         return mesh, None
     source = np.array([interior.landmarks[label] for label in shared])
