@@ -127,6 +127,45 @@ def test_the_cameras_fitted_to_the_best_half_of_the_tracks_resist_a_part_that_mo
     assert trimmed.rmse > np.median(trimmed.point_errors)  # the RMSE is over every sighting, not the best half
 
 
+def _jaw_scene(seed: int, views: int):
+    """A turning head (`views` over ±40°) whose points below y = -0.06 m drop by a random
+    0..10 mm per view, named suspect with the rigid band above them down from y = -0.03:
+    (scene, suspect, jaw, sightings)."""
+    scene = make_scene(SceneParams(n_points=1500, yaw_deg=tuple(np.linspace(-40.0, 40.0, views).tolist())), seed=seed)
+    obs = scene.observations
+    suspect, jaw = scene.points[:, 1] < -0.03, scene.points[:, 1] < -0.06
+    drop = np.random.default_rng(seed).uniform(0, 0.010, len(scene.R))
+    X = scene.points[obs.track] - np.outer(np.where(jaw[obs.track], drop[obs.view], 0.0), [0, 1, 0])
+    return scene, suspect, jaw, _sightings(scene, X, np.random.default_rng(seed + 1))
+
+
+def _rigid_points_error_mm(scene, calibration, rigid) -> float:
+    """RMS distance (mm) of the `rigid` points from the truth after the similarity that
+    maps the calibrated camera centres onto the true ones (how the end-to-end check aligns)."""
+    from o3dface.transforms import fit_similarity
+    centres = lambda R, t: -np.einsum("vji,vj->vi", R, t)
+    X = fit_similarity(centres(calibration.R, calibration.t), centres(scene.R, scene.t)).apply(calibration.points)
+    ok = rigid & np.isfinite(X[:, 0])
+    return float(np.sqrt(np.mean(np.sum((X[ok] - scene.points[ok]) ** 2, axis=1)))) * 1000
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_with_many_views_the_rigid_part_of_the_suspect_tracks_rejoins_the_trimmed_fit(seed):
+    from o3dface.calib.calibrate import CalibrationParams
+    scene, suspect, jaw, sightings = _jaw_scene(seed, views=25)
+    rejoined = calibrate(sightings, scene.image_size, suspect=suspect)
+    left_out = calibrate(sightings, scene.image_size, params=CalibrationParams(rejoin_min_views=100), suspect=suspect)
+    assert left_out.report.n_held_out == suspect.sum()
+    assert jaw.sum() * 0.9 < rejoined.report.n_held_out < suspect.sum()  # the moving jaw stays out, most of the band joins
+    error = lambda c: _rigid_points_error_mm(scene, c, ~jaw)
+    assert error(rejoined) < 0.8 * error(left_out)  # 0.78 -> 0.50, 0.61 -> 0.21 mm
+
+
+def test_with_nine_views_the_suspect_tracks_stay_out():
+    scene, suspect, jaw, sightings = _jaw_scene(0, views=9)
+    assert calibrate(sightings, scene.image_size, suspect=suspect).report.n_held_out == suspect.sum()
+
+
 def test_with_pure_noise_every_track_stays_in_the_fit():
     scene = make_scene(SceneParams(n_points=1500, noise_px=0.3))
     result = calibrate(scene.observations, scene.image_size)

@@ -69,6 +69,19 @@ class CalibrationParams:
     suspect_ratio: tracks named `suspect` (that may move with the face's expression) that
     the calibration first leaves out rejoin its last bundle adjustment when their median
     reprojection error is within this factor of the others' (a rigid head).
+    rejoin_min_views: with at least this many views, the suspect tracks left out so far
+    compete with the others for the trimmed fit below (each kept or not by its own error):
+    the rigid part of the lower face (nostrils, cheeks, chin) then holds the cameras' tilt
+    against the head, which the upper face alone leaves loose (at 33 views the cameras
+    came out tilted by 0.2-0.25° against the head, a bias more views did not average
+    away). Measured through `reconstruct` on talking heads under the photo preset (±40°,
+    1024², seed 0), face RMS aligned by the cameras (focal error), left out -> competing:
+    33 views ict:1 0.0071 (1.06 %) -> 0.0058 (0.21 %), ict:2 0.0101 (0.18 %) -> 0.0089
+    (0.10 %), ict:3 0.0097 (0.18 %) -> 0.0055 (0.16 %); 17 views ict:2 0.0114 (0.03 %) ->
+    0.0107 (0.79 %), ict:3 0.0129 (0.10 %) -> 0.0063 (0.05 %). At 9 views a track spans
+    three or four views, too few for its error to show that it moved: the cameras' points
+    against the truth worsened on ict:2 (seeds 0 and 1), so there they stay out. The cost:
+    the trimmed fit over about twice the tracks (at 33 views 10 -> 37 s on a busy machine).
     trim_fraction: the cameras are last fitted to this fraction of the (not held out)
     tracks that fit them best, the set renewed with each fit until fewer than 1 % of it
     changes or `trim_rounds` fits (least trimmed squares over whole tracks, by C-steps;
@@ -117,6 +130,7 @@ class CalibrationParams:
     trim_fraction: float = 0.5
     trim_rounds: int = 8
     trim_shift_sigmas: float = 3.0
+    rejoin_min_views: int = 13
     radial_terms: int = 0
     fallback_focal_px: float | None = None
     fallback_source: str = "EXIF"
@@ -337,7 +351,8 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
         timings["bundle_all"], clock = time.perf_counter() - clock, time.perf_counter()
     kept = trusted
     if params.trim_fraction < 1 and not held:
-        trimmed = _trimmed_adjustment(result, every, trusted, points, all_inliers, errors, reference, frame,
+        candidates = trusted if observations.n_views < params.rejoin_min_views else np.ones_like(trusted)
+        trimmed = _trimmed_adjustment(result, every, candidates, points, all_inliers, errors, reference, frame,
                                       params, threshold)
         if _contaminated(result, trimmed[0], frame, params.trim_shift_sigmas):
             result, points, all_inliers, errors, kept = trimmed
@@ -348,7 +363,7 @@ def _calibrate(observations: Observations, image_size, params: CalibrationParams
         len(every.view), int(all_inliers.sum()), projective.reference_pair, projective.rmse * frame.scale,
         metric.residual, metric.singular_values / metric.singular_values[0],
         metric.K[0, 0] * frame.scale, result.intrinsic_std_px, max_relative_rotation_deg(metric.R), source,
-        int((~trusted).sum()), int((trusted & ~kept).sum()), timings, refusal=refused)
+        int((~trusted & ~kept).sum()), int((trusted & ~kept).sum()), timings, refusal=refused)
     return Calibration(frame.matrix @ result.K, result.R, result.t, points,
                        track_rms_errors(every.track[all_inliers], errors[all_inliers] * frame.scale, len(points)),
                        all_inliers, result.rmse, report)
