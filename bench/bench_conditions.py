@@ -126,7 +126,7 @@ def measure_dataset(folder: Path, radial_terms: int = 0) -> dict:
         result = reconstruct(photos, clicks, params=params, progress=lambda m: None)
     except Exception as e:  # a failure is a result here
         return {"status": f"{type(e).__name__}: {e}"[:160], "rms": None, "rms_seen": None, "unseen_share": None,
-                "unseen_fraction": None, "focal_err_pct": None, "s2": None, "seconds": time.perf_counter() - start, "max_radius_edge": None}
+                "unseen_fraction": None, "rms_refit": None, "refit_deg": None, "refit_shift": None, "focal_err_pct": None, "s2": None, "seconds": time.perf_counter() - start, "max_radius_edge": None}
     seconds = time.perf_counter() - start
     truth = read_cameras(folder / "cameras.json")
     errors = camera_aligned_face_errors(result.mesh, result.cameras, truth, read_mesh(folder / "scan.ply"),
@@ -145,7 +145,10 @@ def camera_aligned_face_errors(model: o3d.geometry.TriangleMesh, estimated: Came
     samples fewer see ("unseen_share": inside parted lips, behind the nose's wings) and
     the share of the samples they are ("unseen_fraction"). A sample is seen from a
     camera when the ray from its centre first meets the scan there (within 0.1 % of the
-    distance)."""
+    distance). Then what the cameras' alignment adds: the face samples fitted to the
+    aligned model by a rigid point-to-plane ICP, the RMS after it ("rms_refit": the
+    shape's own error), its rotation ("refit_deg") and how far it moves the face's centre
+    ("refit_shift", normalised)."""
     views = sorted(set(estimated.views) & set(truth.views))
     similarity = fit_similarity(np.array([estimated.views[v].centre for v in views]),
                                 np.array([truth.views[v].centre for v in views]))
@@ -154,7 +157,10 @@ def camera_aligned_face_errors(model: o3d.geometry.TriangleMesh, estimated: Came
     centre, radius = face_region(points, 1.1)
     face = np.asarray(face_cloud(scan, centre, radius, samples, seed=0).points)
     aligned = make_mesh(similarity.apply(np.asarray(model.vertices)), np.asarray(model.triangles))
-    squared = (mesh_scene(aligned).compute_distance(float_tensor(face)).numpy() * norm) ** 2
+    model_scene = mesh_scene(aligned)
+    squared = (model_scene.compute_distance(float_tensor(face)).numpy() * norm) ** 2
+    refit = _refit(face, aligned, 0.05 / norm)
+    moved = face @ refit[:3, :3].T + refit[:3, 3]
     scan_scene, seen = mesh_scene(scan), np.zeros(len(face), int)
     for view in truth.views.values():
         towards = face - view.centre
@@ -166,4 +172,18 @@ def camera_aligned_face_errors(model: o3d.geometry.TriangleMesh, estimated: Came
     return {"rms": float(np.sqrt(squared.mean())),
             "rms_seen": float(np.sqrt(squared[shown].mean())) if shown.any() else None,
             "unseen_share": float(squared[~shown].sum() / max(squared.sum(), 1e-30)),
-            "unseen_fraction": float(np.mean(~shown))}
+            "unseen_fraction": float(np.mean(~shown)),
+            "rms_refit": float(np.sqrt(np.mean((model_scene.compute_distance(float_tensor(moved)).numpy() * norm) ** 2))),
+            "refit_deg": float(np.degrees(np.arccos(np.clip((np.trace(refit[:3, :3]) - 1) / 2, -1.0, 1.0)))),
+            "refit_shift": float(np.linalg.norm(refit[:3, :3] @ centre + refit[:3, 3] - centre) * norm)}
+
+
+def _refit(points: np.ndarray, mesh: o3d.geometry.TriangleMesh, max_distance: float) -> np.ndarray:
+    """4x4 rigid transform taking `points` onto `mesh` (point-to-plane ICP from the identity)."""
+    target = o3d.geometry.PointCloud(mesh.vertices)
+    target.normals = o3d.utility.Vector3dVector(np.asarray(mesh.compute_vertex_normals().vertex_normals))
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    return o3d.pipelines.registration.registration_icp(
+        source, target, max_distance, np.eye(4),
+        o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=50)).transformation

@@ -127,8 +127,9 @@ def run_one(job: tuple[str, str, int, bool]) -> dict:
 def summarise(rows: list[dict]) -> list[dict]:
     """Per capture: runs, failures (first message), RMS and focal error median and max,
     S2 median, seconds median, pycolmap's focal error median and in how many of the runs
-    it has ours is the larger, the largest RMS over the surface two views see (in the
-    runs that measured it), the worst radius-edge ratio of the meshes (where measured),
+    it has ours is the larger, the largest RMS over the surface two views see and the
+    RMS after the shape's own refit, median and max (in the runs that measured them), the
+    worst radius-edge ratio of the meshes (where measured),
     and whether it meets its goal."""
     out = []
     for name, (_, _, (median_goal, max_goal)) in CAPTURES.items():
@@ -142,6 +143,7 @@ def summarise(rows: list[dict]) -> list[dict]:
         beside = [r for r in ok if r["colmap_focal_err_pct"] is not None]
         quality = [r["max_radius_edge"] for r in ok if r.get("max_radius_edge") is not None]
         seen = [r["rms_seen"] for r in ok if r.get("rms_seen") is not None]  # rows measured before it lack it
+        refit = [r["rms_refit"] for r in ok if r.get("rms_refit") is not None]  # and before this
         stat = lambda values, f: float(f(values)) if len(values) else None
         meets = (len(ok) == len(mine) and float(np.median(rms)) <= median_goal and float(rms.max()) <= max_goal
                  and float(np.median(focal)) <= FOCAL_GOAL_PCT)
@@ -149,6 +151,8 @@ def summarise(rows: list[dict]) -> list[dict]:
         out.append({"capture": name, "runs": len(mine), "failed": len(failed),
                     "rms_median": stat(rms, np.median), "rms_max": stat(rms, np.max),
                     "rms_seen_max": stat(seen, np.max), "rms_seen_runs": len(seen),
+                    "rms_refit_median": stat(refit, np.median), "rms_refit_max": stat(refit, np.max),
+                    "rms_refit_runs": len(refit),
                     "focal_median_pct": stat(focal, np.median), "focal_max_pct": stat(focal, np.max),
                     "colmap_focal_median_pct": stat(colmap, np.median),
                     "worse_than_colmap": f"{sum(r['focal_err_pct'] > r['colmap_focal_err_pct'] for r in beside)}/{len(beside)}",

@@ -108,3 +108,14 @@ def test_the_error_on_surface_no_two_views_see_is_told_apart(parted_lips):
                                             subject.landmarks, samples=60_000)
     assert everywhere["unseen_share"] == pytest.approx(everywhere["unseen_fraction"], abs=0.03)
     assert everywhere["rms_seen"] == pytest.approx(everywhere["rms"], rel=0.05)
+
+
+def test_five_views_of_the_sample_give_a_mesh_without_skinny_facets(tmp_path):
+    """The grid's second seed of 5 views over ±30° left two caps by a labelled eye corner
+    (radius-edge 2.94): their quad folded by 25-35°, too much for the rounds' flips; the
+    cleanup's flips reach it (`ImproveParams.cleanup_flip_dihedral_deg`)."""
+    from o3dface.filters.quality import measure
+    make_dataset(load_subject("sample"), tmp_path, SynthParams(views=5, yaw_deg=30.0, noise_px=0.5, size=(1024, 1024),
+                                                               seed=1))
+    result = reconstruct(tmp_path / "images", tmp_path / "features.json", progress=lambda m: None)
+    assert measure(result.mesh).max_radius_edge_ratio <= 2.0

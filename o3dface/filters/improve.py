@@ -55,7 +55,11 @@ class ImproveParams:
     target per sweep; border_line / cleanup_border_line: how far off the line through its
     two border neighbours (x their chord) a border vertex may lie and still be collapsed
     along the border, in the rounds / in the cleanup sweeps (0.12: a bend
-    of about 27 deg, the border moving by at most 0.12 x the chord)."""
+    of about 27 deg, the border moving by at most 0.12 x the chord);
+    cleanup_flip_dihedral_deg: the flips' flatness limit in the cleanup sweeps after the
+    first (a cap whose obtuse corner sits by a labelled vertex, which neither moves nor
+    goes, on a quad folded by 25-35°: the sample, 5 views over ±30°, seed 1, radius-edge
+    2.94 left with 25°, 1.92 with 35°)."""
     max_radius_edge_ratio: float = 2.0
     rounds: int = 12
     cleanup_sweeps: int = 6
@@ -63,12 +67,15 @@ class ImproveParams:
     smoothing_step: float = 0.8
     border_line: float = 0.01
     cleanup_border_line: float = 0.12
+    cleanup_flip_dihedral_deg: float = 35.0
 
     def __post_init__(self):
         if (self.max_radius_edge_ratio <= 0.5 or self.rounds < 1 or self.cleanup_sweeps < 1
-                or not 0 < self.smoothing_step <= 1 or not 0 <= self.border_line <= self.cleanup_border_line < 0.5):
+                or not 0 < self.smoothing_step <= 1 or not 0 <= self.border_line <= self.cleanup_border_line < 0.5
+                or not 0 <= self.flip_max_dihedral_deg <= self.cleanup_flip_dihedral_deg < 90):
             raise InputError("ImproveParams", "ratio must exceed 0.5, rounds >= 1, cleanup_sweeps >= 1, "
-                             "smoothing_step in (0, 1], 0 <= border_line <= cleanup_border_line < 0.5")
+                             "smoothing_step in (0, 1], 0 <= border_line <= cleanup_border_line < 0.5, "
+                             "0 <= flip_max_dihedral_deg <= cleanup_flip_dihedral_deg < 90")
 
 
 @dataclass(frozen=True)
@@ -95,14 +102,15 @@ def improve_mesh(mesh: o3d.geometry.TriangleMesh, *, params: ImproveParams = Imp
     counts = np.zeros(3, np.int64)  # flips, splits, collapses
     for _ in range(params.rounds):
         vertices, triangles, pinned, done = _flip_split_and_collapse(vertices, triangles, pinned, params,
-                                                                     params.border_line)
+                                                                     params.border_line, params.flip_max_dihedral_deg)
         counts += done
         vertices = smooth_on_one_rings(vertices, triangles, params.smoothing_step, pinned)
     for sweep in range(params.cleanup_sweeps):  # the last smoothing may leave skinny facets
         if sweep:
             vertices = _smooth_skinny_corners(vertices, triangles, skinny, pinned, params.smoothing_step)
+        dihedral = params.flip_max_dihedral_deg if sweep == 0 else params.cleanup_flip_dihedral_deg
         vertices, triangles, pinned, done = _flip_split_and_collapse(vertices, triangles, pinned, params,
-                                                                     params.cleanup_border_line)
+                                                                     params.cleanup_border_line, dihedral)
         counts += done
         skinny = radius_edge_ratios(vertices, triangles) > params.max_radius_edge_ratio
         if not skinny.any():
@@ -118,14 +126,14 @@ def improve_mesh(mesh: o3d.geometry.TriangleMesh, *, params: ImproveParams = Imp
                                    quality_before=measure(mesh), quality_after=measure(new_mesh))
 
 
-def _flip_split_and_collapse(vertices, triangles, pinned, params, border_line: float):
+def _flip_split_and_collapse(vertices, triangles, pinned, params, border_line: float, max_dihedral_deg: float):
     """One pass of Delaunay flips, needle collapses, encroached border splits, then
     collapses again: (vertices, triangles, pinned grown by the split vertices, (3,) counts
     of flips, splits and collapses). A needle beside the border collapses before its
     neighbour's border edge is split: the midpoint would lie on the line the collapse
     needs, and the facet it makes would be flat (ict:1, photo preset, seed 1: radius-edge
     4.15 left with the split first, 1.79 with the collapse first)."""
-    triangles, flips = flip_to_delaunay(vertices, triangles, params.flip_max_dihedral_deg)
+    triangles, flips = flip_to_delaunay(vertices, triangles, max_dihedral_deg)
     vertices, triangles, before = collapse_needles(vertices, triangles, params.max_radius_edge_ratio, pinned,
                                                    border_line)
     vertices, triangles, splits = split_encroached_borders(vertices, triangles, params.max_radius_edge_ratio)
