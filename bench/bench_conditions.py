@@ -126,7 +126,8 @@ def measure_dataset(folder: Path, radial_terms: int = 0) -> dict:
         result = reconstruct(photos, clicks, params=params, progress=lambda m: None)
     except Exception as e:  # a failure is a result here
         return {"status": f"{type(e).__name__}: {e}"[:160], "rms": None, "rms_seen": None, "unseen_share": None,
-                "unseen_fraction": None, "rms_refit": None, "refit_deg": None, "refit_shift": None, "focal_err_pct": None, "s2": None, "seconds": time.perf_counter() - start, "max_radius_edge": None}
+                "unseen_fraction": None, "rms_refit": None, "refit_deg": None, "refit_shift": None,
+                "focal_err_pct": None, "s2": None, "seconds": time.perf_counter() - start, "max_radius_edge": None}
     seconds = time.perf_counter() - start
     truth = read_cameras(folder / "cameras.json")
     errors = camera_aligned_face_errors(result.mesh, result.cameras, truth, read_mesh(folder / "scan.ply"),

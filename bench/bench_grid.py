@@ -129,8 +129,7 @@ def summarise(rows: list[dict]) -> list[dict]:
     S2 median, seconds median, pycolmap's focal error median and in how many of the runs
     it has ours is the larger, the largest RMS over the surface two views see and the
     RMS after the shape's own refit, median and max (in the runs that measured them), the
-    worst radius-edge ratio of the meshes (where measured),
-    and whether it meets its goal."""
+    worst radius-edge ratio of the meshes (where measured), and whether it meets its goal."""
     out = []
     for name, (_, _, (median_goal, max_goal)) in CAPTURES.items():
         mine = [r for r in rows if r["capture"] == name]
