@@ -59,7 +59,7 @@ class ImproveParams:
     cleanup_flip_dihedral_deg: the flips' flatness limit in the cleanup sweeps after the
     first (a cap whose obtuse corner sits by a labelled vertex, which neither moves nor
     goes, on a quad folded by 25-35°: the sample, 5 views over ±30°, seed 1, radius-edge
-    2.94 left with 25°; with 35° its head 1.79, no more than the mouth's sheet)."""
+    2.94 left with 25°; with 35° the mesh's largest 1.80, the mouth's sheet's own)."""
     max_radius_edge_ratio: float = 2.0
     rounds: int = 12
     cleanup_sweeps: int = 6
