@@ -81,7 +81,8 @@ class CalibrationParams:
     0.0107 (0.79 %), ict:3 0.0129 (0.10 %) -> 0.0063 (0.05 %). At 9 views a track spans
     three or four views, too few for its error to show that it moved: the cameras' points
     against the truth worsened on ict:2 (seeds 0 and 1), so there they stay out. The cost:
-    the trimmed fit over about twice the tracks (at 33 views 10 -> 37 s on a busy machine).
+    the trimmed fit over about twice the tracks (ict:3 at 33 views: that fit 7.8 -> 14.0 s,
+    the calibration 16.9 -> 22.0 s).
     trim_fraction: the cameras are last fitted to this fraction of the (not held out)
     tracks that fit them best, the set renewed with each fit until fewer than 1 % of it
     changes or `trim_rounds` fits (least trimmed squares over whole tracks, by C-steps;
