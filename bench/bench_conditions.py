@@ -27,7 +27,7 @@ import open3d as o3d
 
 from o3dface.capture.conditions import conditions_from
 from o3dface.capture.synth import SynthParams, load_subject, make_dataset
-from o3dface.evaluation.scan import face_cloud, face_region, normalisation
+from o3dface.evaluation.scan import face_cloud, face_region, normalisation, rigid_icp
 from o3dface.filters.quality import make_mesh
 from o3dface.filters.quality import measure as mesh_quality
 from o3dface.io import Cameras, image_files, read_cameras, read_landmarks, read_mesh
@@ -180,11 +180,7 @@ def camera_aligned_face_errors(model: o3d.geometry.TriangleMesh, estimated: Came
 
 
 def _refit(points: np.ndarray, mesh: o3d.geometry.TriangleMesh, max_distance: float) -> np.ndarray:
-    """4x4 rigid transform taking `points` onto `mesh` (point-to-plane ICP from the identity)."""
+    """4x4 rigid transform taking `points` onto `mesh`'s vertices (`rigid_icp`)."""
     target = o3d.geometry.PointCloud(mesh.vertices)
     target.normals = o3d.utility.Vector3dVector(np.asarray(mesh.compute_vertex_normals().vertex_normals))
-    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    return o3d.pipelines.registration.registration_icp(
-        source, target, max_distance, np.eye(4),
-        o3d.pipelines.registration.TransformationEstimationPointToPlane(),
-        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=50)).transformation
+    return rigid_icp(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)), target, max_distance, 50)

@@ -49,12 +49,13 @@ def test_tracks_below_the_midpoint_from_eyes_to_mouth_are_the_expression_tracks(
     assert below.tolist() == [False] * 4 + [False, False, True]     # S1 first, then the lip only
 
 
-def _talking_scene(seed: int = 0, jaw_mm: float = 4.0):
-    """A turning head whose points below y = -0.03 m drop by a random 0..jaw_mm per view
-    (a jaw opening and closing): (scene, lower (n_points,) bool, sightings)."""
-    scene = make_scene(SceneParams(n_points=400, noise_px=0.3), seed=seed)
+def _talking_scene(seed: int = 0, jaw_mm: float = 4.0, views: int = 9, n_points: int = 400, below_m: float = -0.03):
+    """A turning head (`views` over ±40°) whose points below y = `below_m` drop by a random
+    0..jaw_mm per view (a jaw opening and closing): (scene, lower (n_points,) bool, sightings)."""
+    scene = make_scene(SceneParams(n_points=n_points, yaw_deg=tuple(np.linspace(-40.0, 40.0, views).tolist())),
+                       seed=seed)
     obs = scene.observations
-    lower = scene.points[:, 1] < -0.03
+    lower = scene.points[:, 1] < below_m
     drop = np.random.default_rng(seed).uniform(0, jaw_mm / 1000, len(scene.R))
     X = scene.points[obs.track] - np.outer(np.where(lower[obs.track], drop[obs.view], 0.0), [0, 1, 0])
     return scene, lower, _sightings(scene, X, np.random.default_rng(seed + 1))
@@ -131,12 +132,8 @@ def _jaw_scene(seed: int, views: int):
     """A turning head (`views` over ±40°) whose points below y = -0.06 m drop by a random
     0..10 mm per view, named suspect with the rigid band above them down from y = -0.03:
     (scene, suspect, jaw, sightings)."""
-    scene = make_scene(SceneParams(n_points=1500, yaw_deg=tuple(np.linspace(-40.0, 40.0, views).tolist())), seed=seed)
-    obs = scene.observations
-    suspect, jaw = scene.points[:, 1] < -0.03, scene.points[:, 1] < -0.06
-    drop = np.random.default_rng(seed).uniform(0, 0.010, len(scene.R))
-    X = scene.points[obs.track] - np.outer(np.where(jaw[obs.track], drop[obs.view], 0.0), [0, 1, 0])
-    return scene, suspect, jaw, _sightings(scene, X, np.random.default_rng(seed + 1))
+    scene, jaw, sightings = _talking_scene(seed, jaw_mm=10.0, views=views, n_points=1500, below_m=-0.06)
+    return scene, scene.points[:, 1] < -0.03, jaw, sightings
 
 
 def _rigid_points_error_mm(scene, calibration, rigid) -> float:

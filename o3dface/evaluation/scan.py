@@ -229,11 +229,17 @@ def align(model, model_landmarks, scan, scan_landmarks, params: EvaluationParams
     source = face_cloud(make_mesh(sim.apply(np.asarray(model.vertices)), np.asarray(model.triangles)),
                          centre, radius, 20_000, params.seed)
     target = face_cloud(scan, centre, radius, 50_000, params.seed)
-    icp = o3d.pipelines.registration.registration_icp(
-        source, target, 0.1 * radius, np.eye(4),
+    return Similarity.from_matrix(rigid_icp(source, target, 0.1 * radius, params.icp_iterations)).compose(sim)
+
+
+def rigid_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, max_distance: float,
+              iterations: int) -> np.ndarray:
+    """4x4 rigid transform taking `source` onto `target` (which carries normals): point-to-
+    plane ICP from the identity, pairs at most `max_distance` apart."""
+    return o3d.pipelines.registration.registration_icp(
+        source, target, max_distance, np.eye(4),
         o3d.pipelines.registration.TransformationEstimationPointToPlane(),
-        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=params.icp_iterations))
-    return Similarity.from_matrix(icp.transformation).compose(sim)
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations)).transformation
 
 
 def depth_errors(model, scan, landmarks, model_scene, scan_scene) -> tuple[dict[str, float], dict[str, int]]:
