@@ -135,7 +135,7 @@ def add_focal_options(p, sweep: bool = True) -> None:
 def calibration_params(args, calibration):
     """`calibration` (CalibrationParams) with the focal options of `args`."""
     from dataclasses import replace
-    from .calib.calibrate import check_known_focal
+    from .lens import check_known_focal
     check_known_focal(args.focal, args.fov, ("--focal", "--fov"))
     return replace(calibration, focal_px=args.focal, fov_deg=args.fov, focal_sweep=args.sweep,
                    radial_terms=args.radial)

@@ -17,15 +17,17 @@ import struct
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Mapping
+from typing import TYPE_CHECKING, Iterator, Mapping
 
 import cv2
 import numpy as np
-import open3d as o3d
 
 from .errors import ImageError, MeshError, OutputError, SchemaError
 from .labels import LABELS
 from .lens import bend
+
+if TYPE_CHECKING:  # Open3D loads only where a mesh is read or written: a batch's client never needs it
+    import open3d as o3d
 
 
 # ---------------------------------------------------------------- data types
@@ -491,6 +493,7 @@ def read_mesh(path: str | Path, *, texture: str | Path | None = None) -> o3d.geo
     indices in range. `texture` binds an image to the mesh's UVs (a file whose
     material names none, like the sample scan's). Textures are held as Open3D holds
     them, bottom row first (row = v * height); its OBJ reader and writer flip them."""
+    import open3d as o3d
     path = Path(path)
     if not path.is_file():
         raise MeshError(path, "mesh file not found")
@@ -551,6 +554,7 @@ def validate_surface(mesh: o3d.geometry.TriangleMesh, source) -> None:
 def _drop_empty_textures(mesh: o3d.geometry.TriangleMesh) -> None:
     """Open3D's OBJ reader puts an empty texture first (material 0 = no map): drop it
     and renumber the material ids, so `has_textures()` tells the truth."""
+    import open3d as o3d
     present = [not t.is_empty() for t in mesh.textures]
     if not present or all(present):
         return
@@ -566,6 +570,7 @@ def _drop_empty_textures(mesh: o3d.geometry.TriangleMesh) -> None:
 def write_mesh(path: str | Path, mesh: o3d.geometry.TriangleMesh, protect=()) -> Path:
     """Write a mesh atomically; OBJ writes its .mtl and `<stem>_texture.png` beside it,
     GLB embeds the texture."""
+    import open3d as o3d
     path = Path(path)
     if path.suffix.lower() == ".obj":
         return _write_obj(path, mesh, protect)
@@ -582,6 +587,7 @@ def write_mesh(path: str | Path, mesh: o3d.geometry.TriangleMesh, protect=()) ->
 
 def _write_obj(path: Path, mesh, protect) -> Path:
     """OBJ + MTL + texture, each renamed into place; the OBJ last, so it never names a missing file."""
+    import open3d as o3d
     refuse_overwrite(path, protect)
     make_output_folder(path.parent)
     with tempfile.TemporaryDirectory(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent) as tmpdir:
@@ -609,6 +615,7 @@ def _name_textures(folder: Path, stem: str) -> None:
 
 def write_point_cloud(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None, protect=()) -> Path:
     """(n, 3) points (and (n, 3) colours in [0, 1]) -> a PLY point cloud, atomically."""
+    import open3d as o3d
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float).reshape(-1, 3)))
     if colors is not None:
         cloud.colors = o3d.utility.Vector3dVector(np.asarray(colors, float))

@@ -1,9 +1,23 @@
-"""Radial lens distortion, OpenCV's k1, k2 on normalised coordinates: x_d = x (1 + k1 r²
+"""The lens: what a user may know of it (a focal length or field of view, checked here)
+and its radial distortion, OpenCV's k1, k2 on normalised coordinates: x_d = x (1 + k1 r²
 + k2 r⁴). One model for the cameras' projection (`io.Cameras.project`), the renderer's
 rays (`render.camera_rays`), the bundle adjustment and the calibration's undistortion."""
 from __future__ import annotations
 
 import numpy as np
+
+from .errors import InputError
+
+
+def check_known_focal(focal_px, fov_deg, names: tuple[str, str] = ("focal_px", "fov_deg")) -> None:
+    """InputError naming the setting (`names`) when a known focal length is not a positive
+    number of pixels, a field of view not within 5-150°, or both are given."""
+    if focal_px is not None and not (isinstance(focal_px, (int, float)) and focal_px > 0):
+        raise InputError(names[0], f"must be a positive number of pixels, got {focal_px!r}")
+    if fov_deg is not None and not (isinstance(fov_deg, (int, float)) and 5 <= fov_deg <= 150):
+        raise InputError(names[1], f"must be between 5 and 150 degrees, got {fov_deg!r}")
+    if focal_px is not None and fov_deg is not None:
+        raise InputError(names[1], "give the focal length or the field of view, not both")
 
 
 def bend(x: np.ndarray, k) -> np.ndarray:

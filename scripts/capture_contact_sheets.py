@@ -13,7 +13,7 @@ from pathlib import Path
 
 from o3dface.capture.conditions import PRESETS
 from o3dface.capture.synth import SynthParams, load_subject, make_dataset
-from o3dface.evaluation.figures import tile_sheet
+from o3dface.evaluation.charts import tile_sheet
 from o3dface.io import read_image
 
 REPO = Path(__file__).resolve().parents[1]

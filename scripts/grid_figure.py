@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from o3dface.errors import InputError
-from o3dface.evaluation.figures import table_heat_map
+from o3dface.evaluation.charts import table_heat_map
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -185,6 +185,22 @@ def test_bad_batch_arguments_are_one_line_errors(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+def test_the_batch_client_loads_neither_open3d_nor_scipy(first_run, tmp_path):
+    """The client reads manifests, fingerprints inputs and writes the summary; the workers
+    run the pipeline. Run again over finished subjects, in a fresh interpreter, it imports
+    none of the pipeline's libraries (their 1.5 s would add to every batch's start)."""
+    source, out = tmp_path / "in", tmp_path / "out"
+    for name in ("a", "b"):
+        shutil.copytree(first_run[0] / name, source / name)
+        shutil.copytree(first_run[1] / name, out / name)
+    script = ("import sys\nfrom o3dface.cli import main\n"
+              f"code = main(['batch', {str(source)!r}, '--out', {str(out)!r}, *{SMALL!r}])\n"
+              "print(code, 'open3d' in sys.modules, 'scipy' in sys.modules)\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=_env(), timeout=120)
+    assert done.stdout.split()[-3:] == ["0", "False", "False"], done.stdout + done.stderr
+    assert "2 finished before, 0 to do" in done.stderr
+
+
 def test_batch_on_a_separate_scheduler_survives_a_killed_worker(first_run, dataset, tmp_path):
     """`dask scheduler` and two `dask worker` processes; the worker that starts a subject
     is killed mid-task; Dask runs the task again on the other and the batch completes."""

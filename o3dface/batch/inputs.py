@@ -48,7 +48,7 @@ class SubjectParams:
                 raise InputError(name, f"must be an integer between {low} and {high}, got {value!r}")
         if not isinstance(self.max_point_error_px, (int, float)) or not 0 < self.max_point_error_px < 1e3:
             raise InputError("max_point_error_px", f"must be a positive number of pixels, got {self.max_point_error_px!r}")
-        from ..calib.calibrate import check_known_focal
+        from ..lens import check_known_focal
         check_known_focal(self.focal_px, self.fov_deg)
         if self.radial_terms not in (0, 1, 2):
             raise InputError("radial_terms", f"must be 0, 1 (k1) or 2 (k1, k2), got {self.radial_terms!r}")

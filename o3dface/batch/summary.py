@@ -61,7 +61,7 @@ def summary_csv(records: list[dict]) -> str:
 def contact_sheet(out: Path, records: list[dict], path: Path, tile: int = 192, protect=()) -> Path:
     """Each subject's front snapshot (OUT/<subject>/snapshots/textured.png, its first
     square) labelled with its id; a grey tile for a subject without one."""
-    from ..evaluation.figures import tile_sheet
+    from ..evaluation.charts import tile_sheet
     tiles, labels = [], []
     for r in records:
         snapshot = Path(out) / r["subject"] / "snapshots" / "textured.png"

@@ -269,17 +269,6 @@ def _with_radial_distortion(observations: Observations, image_size, params: Cali
                    report=replace(second.report, distortion_std=std))
 
 
-def check_known_focal(focal_px, fov_deg, names: tuple[str, str] = ("focal_px", "fov_deg")) -> None:
-    """InputError naming the setting (`names`) when a known focal length is not a positive
-    number of pixels, a field of view not within 5-150°, or both are given."""
-    if focal_px is not None and not (isinstance(focal_px, (int, float)) and focal_px > 0):
-        raise InputError(names[0], f"must be a positive number of pixels, got {focal_px!r}")
-    if fov_deg is not None and not (isinstance(fov_deg, (int, float)) and 5 <= fov_deg <= 150):
-        raise InputError(names[1], f"must be between 5 and 150 degrees, got {fov_deg!r}")
-    if focal_px is not None and fov_deg is not None:
-        raise InputError(names[1], "give the focal length or the field of view, not both")
-
-
 def _without_lens(calibration: Calibration, reason: str) -> Calibration:
     return replace(calibration, report=replace(calibration.report, lens_refusal=reason))
 

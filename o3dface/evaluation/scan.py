@@ -345,7 +345,8 @@ def write_evaluation(result: Evaluation, model: o3d.geometry.TriangleMesh, scan:
     from pathlib import Path
 
     from ..io import jsonable, write_json
-    from .figures import comparison_sheet, heat_map, histogram
+    from .charts import histogram
+    from .figures import comparison_sheet, heat_map
     out = Path(out_dir)
     aligned = o3d.geometry.TriangleMesh(model)
     aligned.vertices = o3d.utility.Vector3dVector(result.alignment.apply(np.asarray(model.vertices)))

@@ -16,12 +16,16 @@ import math
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+import cv2
 import numpy as np
 
 from ..io import write_text
 from .inline import three_script
-from .overlay import Overlay, jpeg
+
+if TYPE_CHECKING:  # the overlays are drawn with Open3D's ray casts; a batch page needs none
+    from .overlay import Overlay
 
 THUMBNAIL_SIDE = 200
 
@@ -205,3 +209,14 @@ def _text(value) -> str:
 
 def _data_url(jpeg_bytes: bytes) -> str:
     return "data:image/jpeg;base64," + base64.b64encode(jpeg_bytes).decode()
+
+
+def jpeg(image: np.ndarray, max_side: int, quality: int = 85) -> bytes:
+    """(h, w, 3) RGB, uint8 or float in [0, 1] -> JPEG bytes, downscaled to at most `max_side` a side."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8:
+        image = np.clip(np.rint(image * 255.0), 0, 255).astype(np.uint8)
+    scale = max_side / max(image.shape[:2])
+    if scale < 1.0:
+        image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    return cv2.imencode(".jpg", cv2.cvtColor(image[..., :3], cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])[1].tobytes()

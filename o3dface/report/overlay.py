@@ -18,6 +18,7 @@ from ..errors import InputError
 from ..io import Cameras, resized_pixels
 from ..raycasting import mesh_scene
 from ..render import camera_rays
+from .html import jpeg
 
 OUTLINE, REPROJECTED, MEASURED = (60, 220, 60), (235, 40, 40), (255, 230, 0)  # RGB
 
@@ -105,14 +106,3 @@ def _crosses(image: np.ndarray, centres: np.ndarray, half: float, colour) -> Non
     arms = half * np.array([[[-1, -1], [1, 1]], [[-1, 1], [1, -1]]], float)
     segments = np.rint((centres[:, None, None, :] + arms[None]) * 16).astype(np.int32).reshape(-1, 2, 2)
     cv2.polylines(image, list(segments), False, colour, 1, cv2.LINE_AA, shift=4)
-
-
-def jpeg(image: np.ndarray, max_side: int, quality: int = 85) -> bytes:
-    """(h, w, 3) RGB, uint8 or float in [0, 1] -> JPEG bytes, downscaled to at most `max_side` a side."""
-    image = np.asarray(image)
-    if image.dtype != np.uint8:
-        image = np.clip(np.rint(image * 255.0), 0, 255).astype(np.uint8)
-    scale = max_side / max(image.shape[:2])
-    if scale < 1.0:
-        image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    return cv2.imencode(".jpg", cv2.cvtColor(image[..., :3], cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])[1].tobytes()

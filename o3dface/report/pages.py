@@ -10,8 +10,8 @@ import numpy as np
 import open3d as o3d
 
 from ..io import Cameras, jsonable, read_image
-from .html import Picture, SubjectPage, Table
-from .overlay import OverlayParams, jpeg, overlays
+from .html import Picture, SubjectPage, Table, jpeg
+from .overlay import OverlayParams, overlays
 from .scene import scene_data
 
 PICTURE_SIDE = 1100

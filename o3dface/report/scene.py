@@ -14,7 +14,7 @@ import open3d as o3d
 from ..io import Cameras
 from ..outputs.gltf import gltf_arrays
 from ..transforms import Similarity
-from .overlay import jpeg
+from .html import jpeg
 
 BACKGROUND = "#f4f4f2"
 
