@@ -237,6 +237,23 @@ def test_obj_writes_its_material_and_texture(tmp_path):
     assert len(back.triangles) == 12 and back.has_textures()
 
 
+def test_writing_a_textured_mesh_with_normals_prints_no_warning(tmp_path, capfd):
+    """PLY cannot hold the texture nor OBJ the triangle normals: written knowingly, so
+    Open3D's warnings about it would only clutter the console of every run."""
+    mesh = o3d.geometry.TriangleMesh.create_box(create_uv_map=True)
+    mesh.textures = [o3d.geometry.Image(np.full((8, 8, 3), 200, np.uint8))]
+    mesh.triangle_material_ids = o3d.utility.IntVector(np.zeros(len(mesh.triangles), np.int32))
+    mesh.compute_triangle_normals()
+    level = o3d.utility.get_verbosity_level()
+    capfd.readouterr()
+    io.write_mesh(tmp_path / "head.ply", mesh)
+    io.write_mesh(tmp_path / "head.obj", mesh)
+    printed = capfd.readouterr()
+    assert "WARNING" not in printed.out + printed.err, printed
+    assert (tmp_path / "head.ply").is_file() and (tmp_path / "head.obj").is_file()
+    assert o3d.utility.get_verbosity_level() == level  # restored
+
+
 # ------------------------------------------------------------------ atomic writes
 def test_writer_refuses_to_overwrite_an_input(tmp_path):
     inputs = tmp_path / "photos"
