@@ -30,7 +30,7 @@ from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 TITLE = "Batch: 8 ICT subjects, 768x768, serial vs LocalCluster(2 workers x 1 thread)"
 # the eight identities of the first measurement, kept so that rounds compare
 SEEDS = [int(s) for s in os.environ.get("O3DFACE_BENCH_BATCH_SEEDS", "1 2 4 6 7 8 9 10").split()]
-ROUNDS = int(os.environ.get("O3DFACE_BENCH_BATCH_ROUNDS", "3"))
+ROUNDS = int(os.environ.get("O3DFACE_BENCH_BATCH_ROUNDS", "5"))
 HERE = Path(__file__).resolve().parent / "out" / "batch"
 
 
