@@ -1,6 +1,7 @@
-"""Pictures that come with the numbers: model-and-scan sheets (the paper's figures 3
-and 5) and error heat maps (histograms and sheets of tiles: `charts`). Meshes are in the head frame (Y up, +Z out of
-the face); views are ray cast (exact, never stall) with Lambertian light.
+"""Pictures of meshes that come with the numbers: model-and-scan sheets (the paper's
+figures 3 and 5) and error heat maps (histograms and sheets of tiles: `charts`). Meshes
+are in the head frame (Y up, +Z out of the face); views are ray cast (exact, never
+stall) with Lambertian light.
 """
 from __future__ import annotations
 
