@@ -579,15 +579,16 @@ def write_mesh(path: str | Path, mesh: o3d.geometry.TriangleMesh, protect=()) ->
         with atomic_path(path, protect) as tmp:
             tmp.write_bytes(glb_bytes(mesh))
         return path
-    with atomic_path(path, protect) as tmp, _errors_only(o3d):
+    with atomic_path(path, protect) as tmp, _errors_only():
         if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False):
             raise OutputError(f"{path}: the mesh could not be written")
     return path
 
 
-def _errors_only(o3d):
+def _errors_only():
     """Open3D's log held to errors while it writes a format chosen knowingly: its warnings
     say what the format cannot hold (a PLY no texture, an OBJ no triangle normals)."""
+    import open3d as o3d
     return o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error)
 
 
@@ -598,7 +599,7 @@ def _write_obj(path: Path, mesh, protect) -> Path:
     make_output_folder(path.parent)
     with tempfile.TemporaryDirectory(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent) as tmpdir:
         staged = Path(tmpdir) / path.name
-        with _errors_only(o3d):
+        with _errors_only():
             written = o3d.io.write_triangle_mesh(str(staged), mesh, write_ascii=True)
         if not written:
             raise OutputError(f"{path}: the mesh could not be written")
