@@ -76,6 +76,26 @@ def test_small_images_are_tracked_enlarged(tmp_path):
     assert errors[768] < 0.01 and errors[768] < errors[0] / 2  # measured 0.32 % against 3.18 %
 
 
+def test_enlarged_images_keep_the_original_spacing_of_corners(tmp_path):
+    """Enlarged, 640x480 had kept its corners as far apart as the enlarged pixels say: half
+    the tracks of 1024², the cameras tilted against the head. ict:108, the grid's worst
+    head there: spaced as the original (the rule) against as the enlargement (twice the
+    distance), 7,412 tracks against 3,641 and the face RMS aligned by the cameras 0.0119
+    against 0.0173 with the coarse generic head (the grid, dense head: 0.0072 / 0.0138)."""
+    make_dataset(load_subject("ict:108"), tmp_path, SynthParams(views=9, yaw_deg=40.0, noise_px=0.5, size=(640, 480)))
+    truth, scan = read_cameras(tmp_path / "cameras.json"), read_mesh(tmp_path / "scan.ply")
+    landmarks = read_landmarks(tmp_path / "landmarks.json")
+    rms, tracks = {}, {}
+    for factor in (1, 2):
+        tracking = replace(PARAMS.features.tracking, min_distance_px=factor * PARAMS.features.tracking.min_distance_px)
+        params = replace(PARAMS, features=replace(PARAMS.features, tracking=tracking))
+        result = reconstruct(tmp_path / "images", tmp_path / "features.json", params=params, progress=lambda m: None)
+        rms[factor] = camera_aligned_face_errors(result.mesh, result.cameras, truth, scan, landmarks, samples=50_000)["rms"]
+        tracks[factor] = result.report["s2_points"]
+    assert tracks[1] > 1.6 * tracks[2], tracks
+    assert rms[1] < 0.8 * rms[2], rms
+
+
 @pytest.fixture(scope="module")
 def parted_lips():
     """ict:118, whose lips part (its scan holds surface inside the mouth), and its true cameras."""

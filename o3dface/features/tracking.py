@@ -96,7 +96,14 @@ class TrackingParams:
     the positions mapped back: at 640x480 the same tracker, its sizes scaled down, lost
     the focal length by per cents (ict:115 and ict:118 4.4 %, ict:101 3.2 %; twice the
     size: 0.9-1.0 %, 0.6 % on ict:112 from 1.5 %), while at 768² twice the size gained
-    little (RMS 0.0003-0.0009 on four heads) for four times the tracking's time."""
+    little (RMS 0.0003-0.0009 on four heads) for four times the tracking's time. The
+    corners' spacing is not enlarged with the image (`min_distance_px` x the original's
+    scale, in the enlarged pixels): enlarging adds no texture to space them by, and with
+    the spacing enlarged too, 640x480 kept half the tracks of 1024² (ict:108: 3,650 against
+    7,000) and its cameras shared a 0.3° tilt against the head. Measured over the grid's
+    21 heads at 640x480, seeds 0 / 1: RMS median 0.0056 / 0.0057 -> 0.0055 / 0.0057, max
+    0.0138 / 0.0114 -> 0.0083 / 0.0086, focal error median 0.29 / 0.25 -> 0.17 / 0.21 %,
+    S2 about 3,900 -> 7,900 points, 20 % more time."""
     max_corners: int = 4000
     quality: float = 1e-4
     min_distance_px: float = 4.0
@@ -162,7 +169,8 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
     if factor > 1:
         large = [cv2.resize(g, None, fx=factor, fy=factor, interpolation=cv2.INTER_LINEAR) for g in grey]
         clicks = [{label: resized_pixels(xy, factor) for label, xy in view.items()} for view in s1_xy]
-        positions, report = track_points(large, clicks, replace(params, min_side_px=0), scale=scale * factor)
+        spaced = replace(params, min_side_px=0, min_distance_px=params.min_distance_px / factor)
+        positions, report = track_points(large, clicks, spaced, scale=scale * factor)
         return resized_pixels(positions, 1 / factor), report
     n = len(grey)
 
