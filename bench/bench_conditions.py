@@ -25,14 +25,15 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
+from o3dface.calib.stage import with_exif_focal
 from o3dface.capture.conditions import conditions_from
 from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.evaluation.scan import face_cloud, face_region, normalisation, rigid_icp
 from o3dface.filters.quality import make_mesh
 from o3dface.filters.quality import measure as mesh_quality
-from o3dface.io import Cameras, image_files, read_cameras, read_landmarks, read_mesh
+from o3dface.io import Cameras, image_files, load_images, read_cameras, read_landmarks, read_mesh
 from o3dface.landmarks.supply import s1_for_photos
-from o3dface.pipeline import ReconstructParams, load_images, reconstruct, with_exif_focal
+from o3dface.pipeline import ReconstructParams, reconstruct
 from o3dface.raycasting import float_tensor, mesh_scene
 from o3dface.transforms import fit_similarity
 

@@ -14,7 +14,7 @@ from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.cli import main as cli
 from o3dface.landmarks import find_landmarks
 from o3dface.landmarks.detect import detect_faces
-from o3dface.pipeline import load_images
+from o3dface.io import load_images
 
 TITLE = "Landmarks without clicks: sample subject, 9 views +-40 deg, 1024x1024"
 SIZE = int(os.environ.get("O3DFACE_BENCH_LANDMARKS_SIZE", "1024"))

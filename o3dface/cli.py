@@ -160,9 +160,10 @@ def _reconstruct(folder: Path, features: Path | None, generic: str, out: Path, r
     """Reconstruct from `folder`'s photos and `features` (None: the landmarks are detected;
     a file lacking labels is completed with detected ones; `landmarks.supply`)."""
     from dataclasses import replace
-    from .io import image_files, image_folder, refuse_overwrite
+    from .calib.stage import with_exif_focal
+    from .io import image_files, image_folder, load_images, refuse_overwrite
     from .landmarks.supply import s1_for_photos
-    from .pipeline import ReconstructParams, load_images, reconstruct, with_exif_focal, write_outputs
+    from .pipeline import ReconstructParams, reconstruct, write_outputs
     protect = (folder,) if features is None else (folder, features)
     refuse_overwrite(out, protect)
     params = params or ReconstructParams()
@@ -195,16 +196,15 @@ def add_calibrate(commands) -> None:
 
 def run_calibrate(args) -> int:
     from dataclasses import replace
-    from .features.points import build_tracks
-    from .io import image_files, jsonable, read_features, refuse_overwrite, write_cameras, write_point_cloud
-    from .io import image_folder
-    from .pipeline import (ReconstructParams, calibrate_tracks, calibrated_cameras, calibration_warnings,
-                           describe_distortion, describe_exif, load_images, with_exif_focal)
-    params = ReconstructParams()
-    params = replace(params, calibration=calibration_params(args, params.calibration))
+    from .calib.calibrate import CalibrationParams
+    from .calib.stage import (calibrate_tracks, calibrated_cameras, calibration_warnings, describe_distortion,
+                              describe_exif, with_exif_focal)
+    from .features.points import FACE_TRACKS, build_tracks
+    from .io import image_files, image_folder, jsonable, load_images, read_features, refuse_overwrite, write_cameras
+    from .io import write_point_cloud
+    settings = calibration_params(args, CalibrationParams())
     if args.free_principal_point:
-        bundle = replace(params.calibration.bundle, free_principal_point=True)
-        params = replace(params, calibration=replace(params.calibration, bundle=bundle))
+        settings = replace(settings, bundle=replace(settings.bundle, free_principal_point=True))
     features = args.features or args.dir / "features.json"
     protect = (args.dir, features)
     refuse_overwrite(args.out, protect)
@@ -212,11 +212,11 @@ def run_calibrate(args) -> int:
     photos = load_images(images)
     size = next(iter(photos.values())).shape[1::-1]
     clicks = read_features(features, image_size=tuple(size), views=list(photos))
-    settings = with_exif_focal(params.calibration, image_files(images))
+    settings = with_exif_focal(settings, image_files(images))
     exif = None if settings.focal_given else settings.fallback_focal_px
     if exif is not None:
         print(describe_exif(settings), file=sys.stderr)
-    tracks = build_tracks(photos, clicks, params.features)
+    tracks = build_tracks(photos, clicks, FACE_TRACKS)
     calibration = calibrate_tracks(tracks, tuple(size), settings)
     warnings = calibration_warnings(calibration, exif)
     for warning in warnings:
@@ -411,7 +411,7 @@ def run_landmarks(args) -> int:
     from .io import image_folder
     from .landmarks import check_s1
     from .landmarks.supply import detect_and_say
-    from .pipeline import load_images
+    from .io import load_images
     refuse_overwrite(args.out, (args.dir,))
     features = detect_and_say(load_images(image_folder(args.dir)), say)
     check_s1(features, args.dir)

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Iterator, Mapping
 import cv2
 import numpy as np
 
-from .errors import ImageError, MeshError, OutputError, SchemaError
+from .errors import DegenerateInputError, ImageError, InputError, MeshError, OutputError, SchemaError
 from .labels import LABELS
 from .lens import bend
 
@@ -282,6 +282,23 @@ def read_images(paths) -> dict[str, np.ndarray]:
                 f"image is {image.shape[1]}x{image.shape[0]}, but {first_name} is "
                 f"{first.shape[1]}x{first.shape[0]}: all views must have one size")
     return images
+
+
+def load_images(images) -> dict[str, np.ndarray]:
+    """A folder, a list of image files or a dict name -> image -> {name: (h, w, 3) uint8}."""
+    if isinstance(images, dict):
+        return images
+    if isinstance(images, (str, Path)):
+        folder = Path(images)
+        if not folder.is_dir():
+            raise InputError(folder, "image folder not found")
+        images = image_files(folder)
+        if not images:
+            raise InputError(folder, f"holds no images ({', '.join(IMAGE_SUFFIXES)})")
+    photos = read_images(images)
+    if len(photos) < 3:
+        raise DegenerateInputError(Path(images[0]).parent, f"{len(photos)} image(s); self-calibration needs at least 3 views")
+    return photos
 
 
 def write_image(path: str | Path, image: np.ndarray, protect=(), jpeg_quality: int = 95,
@@ -623,12 +640,24 @@ def _name_textures(folder: Path, stem: str) -> None:
 
 
 def write_point_cloud(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None, protect=()) -> Path:
-    """(n, 3) points (and (n, 3) colours in [0, 1]) -> a PLY point cloud, atomically."""
-    import open3d as o3d
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float).reshape(-1, 3)))
+    """(n, 3) points (and (n, 3) colours in [0, 1]) -> a binary PLY point cloud, atomically
+    (written here, not through Open3D, so that `o3dface calibrate` never loads it)."""
+    points = np.asarray(points, float).reshape(-1, 3)
+    fields = [(axis, "<f8") for axis in "xyz"]
     if colors is not None:
-        cloud.colors = o3d.utility.Vector3dVector(np.asarray(colors, float))
+        colors = np.asarray(colors, float).reshape(-1, 3)
+        if len(colors) != len(points):
+            raise ValueError(f"{len(colors)} colours for {len(points)} points")
+        fields += [(channel, "u1") for channel in ("red", "green", "blue")]
+    rows = np.empty(len(points), dtype=fields)
+    for i, axis in enumerate("xyz"):
+        rows[axis] = points[:, i]
+    if colors is not None:
+        for i, channel in enumerate(("red", "green", "blue")):
+            rows[channel] = np.clip(np.rint(colors[:, i] * 255), 0, 255)
+    header = "".join(["ply\nformat binary_little_endian 1.0\n", f"element vertex {len(points)}\n",
+                      *(f"property {'double' if kind == '<f8' else 'uchar'} {name}\n" for name, kind in fields),
+                      "end_header\n"])
     with atomic_path(path, protect) as tmp:
-        if not o3d.io.write_point_cloud(str(tmp), cloud):
-            raise OutputError(f"{path}: the point cloud could not be written")
+        Path(tmp).write_bytes(header.encode("ascii") + rows.tobytes())
     return Path(path)

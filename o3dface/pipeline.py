@@ -20,16 +20,18 @@ from typing import Callable
 import numpy as np
 import open3d as o3d
 
-from .calib.calibrate import Calibration, CalibrationParams, calibrate
+from .calib.calibrate import CalibrationParams
 from .calib.labelled import LabelledParams, triangulate_labelled
 from .calib.observations import Observations
+from .calib.stage import (calibrate_tracks, calibrated_cameras, calibration_warnings, describe_distortion, describe_exif,
+                          with_exif_focal)
 from .errors import DegenerateInputError, InputError
-from .features.points import MatchParams, TrackParams, Tracks, build_tracks
+from .features.points import FACE_TRACKS, TrackParams, Tracks, build_tracks
 from .filters.deform import DeformParams, deform
 from .filters.mouth import add_mouth_interior, load_mouth_interior
 from .filters.quality import make_mesh
 from .head import load_generic
-from .io import IMAGE_SUFFIXES, Cameras, Features, View, exif_focal_px, image_files, read_features, read_images
+from .io import Cameras, Features, image_files, load_images, read_features
 from .labels import BAND_BOUNDARIES, LABELS
 from .landmarks.sanity import check_s1
 from .landmarks.surface import nose_tip_on_points
@@ -50,15 +52,12 @@ class ReconstructParams:
     the sample over ±40°, face RMS at 17 views 0.0047 -> 0.0042, and on a photo-like
     capture 0.0113 -> 0.0073 at 17 views, 0.0122 -> 0.0116 at 33; 9 views keep every
     point; 8° did worse on the plain 17 views, 0.0056); labelled: how S1 is
-    triangulated from the calibrated cameras (`calib.labelled`). With S2 matched
-    (`features.s2 = "match"`), the corners are sought in the S1 hull grown by 0.45 (up
-    onto the forehead and out to the face's sides) down to 3e-4 x the strongest
-    response (low-texture skin); S2 tracking's own defaults reach further.
+    triangulated from the calibrated cameras (`calib.labelled`); features: the tracking
+    (`features.FACE_TRACKS`).
     mouth_interior: the deformed head gets the inside of the mouth behind its lips
     (`filters.mouth`), which no view shows and a scan of a parted mouth has."""
     generic: str = "dense"
-    features: TrackParams = field(default_factory=lambda: TrackParams(
-        matches=MatchParams(margin=0.45, quality=0.0003)))
+    features: TrackParams = FACE_TRACKS
     calibration: CalibrationParams = field(default_factory=CalibrationParams)
     deform: DeformParams = field(default_factory=DeformParams)
     texture: TextureParams = field(default_factory=TextureParams)
@@ -143,87 +142,6 @@ def reconstruct(images, features, generic: str | None = None, *,
                   sightings, photos)
 
 
-def with_exif_focal(calibration: CalibrationParams, photo_files) -> CalibrationParams:
-    """`calibration` with the photographs' EXIF focal length (`io.exif_focal_px`) as its
-    fallback, where they carry one; not read when the focal length is given or a
-    fallback is already set."""
-    if calibration.focal_given or calibration.fallback_focal_px is not None:
-        return calibration
-    return replace(calibration, fallback_focal_px=exif_focal_px(photo_files))
-
-
-def describe_exif(calibration: CalibrationParams) -> str:
-    """The console's line for a fallback focal length (`with_exif_focal`)."""
-    return (f"the photographs' {calibration.fallback_source} gives a focal length of "
-            f"{calibration.fallback_focal_px:.1f} px: the start if the views refuse to self-calibrate")
-
-
-def describe_distortion(c: Calibration) -> str:
-    """The lens for the console: ', radial distortion k1 ... (±std)', or '' for a pinhole."""
-    if c.distortion is None:
-        return ""
-    (k1, k2), (s1, s2) = c.distortion, c.report.distortion_std
-    return f", radial distortion k1 {k1:+.4f} (±{s1:.4f})" + (f", k2 {k2:+.4f} (±{s2:.4f})" if k2 or s2 else "")
-
-
-def calibrate_tracks(tracks: Tracks, size: tuple[int, int], params: CalibrationParams) -> Calibration:
-    """The calibration of `tracks` (`features.build_tracks`) in images of `size` (w, h),
-    the lips and jaw (`Tracks.expression_tracks`) held out unless they turn out rigid:
-    the one place `reconstruct` and `o3dface calibrate` both calibrate through."""
-    return calibrate(tracks.observations(), size, params=params, suspect=tracks.expression_tracks())
-
-
-def calibration_warnings(calibration: Calibration, exif_focal: float | None = None) -> list[str]:
-    """What the user should know about a calibration that was accepted. Tracks of the lips
-    and jaw held out as not rigid with the rest mean a face that moved between the views
-    (talking): the rest then still moves a little with it, and the focal length comes out a
-    few per cent off (the photo preset on ict:1-3: 1.8-8 %, against 0.02-0.04 % for the
-    same captures without expressions), a bias its standard deviation does not show. A
-    self-calibration refused and replaced by the EXIF's focal length says so; one that
-    lands more than EXIF_DISAGREES from the EXIF's is named beside it; a lens distortion
-    asked for and not estimated says why."""
-    report, warnings = calibration.report, []
-    if report.refusal is not None:
-        how = ("started the bundle adjustment instead, which then pinned it down" if report.focal_source.endswith("adjusted")
-               else "was held instead")
-        warnings.append(f"self-calibration refused ({report.refusal}); the focal length of the photographs' EXIF "
-                        f"{how}: {calibration.K[0, 0]:.1f} px")
-    elif exif_focal is not None and report.focal_source == "self-calibration":
-        off = calibration.K[0, 0] / exif_focal - 1
-        if abs(off) > EXIF_DISAGREES:
-            warnings.append(f"the self-calibrated focal length, {calibration.K[0, 0]:.1f} px, is {100 * off:+.1f} % "
-                            f"from the EXIF's {exif_focal:.1f} px: if the EXIF is right, give --focal "
-                            f"{exif_focal:.1f}")
-    if report.lens_refusal is not None:
-        warnings.append(f"calibrated as a pinhole: {report.lens_refusal}")
-    if report.n_held_out:
-        warnings.append(f"{report.n_held_out} tracks of the lips and jaw moved apart from the rest of the head "
-                        "between the views (a talking subject?) and were left out of the calibration" +
-                        ("; the focal length may still be a few per cent off: give it with --focal PX or --fov DEG "
-                         "if it is known" if report.focal_source == "self-calibration" else ""))
-    return warnings
-
-
-EXIF_DISAGREES = 0.05  # phones round the 35 mm equivalent to a millimetre (26 mm: ±2 %)
-
-
-def load_images(images) -> dict[str, np.ndarray]:
-    """A folder, a list of image files or a dict name -> image -> {name: (h, w, 3) uint8}."""
-    if isinstance(images, dict):
-        return images
-    if isinstance(images, (str, Path)):
-        folder = Path(images)
-        if not folder.is_dir():
-            raise InputError(folder, "image folder not found")
-        images = image_files(folder)
-        if not images:
-            raise InputError(folder, f"holds no images ({', '.join(IMAGE_SUFFIXES)})")
-    photos = read_images(images)
-    if len(photos) < 3:
-        raise DegenerateInputError(Path(images[0]).parent, f"{len(photos)} image(s); self-calibration needs at least 3 views")
-    return photos
-
-
 def _describe_deformation(deformed) -> str:
     vertices, _, report, mouth = deformed
     c = report.cavity
@@ -249,21 +167,6 @@ def _check_labels(clicks: Features, source) -> None:
 def _size(photos: dict[str, np.ndarray]) -> tuple[int, int]:
     h, w = next(iter(photos.values())).shape[:2]
     return w, h
-
-
-def calibrated_cameras(calibration, views: list[str], size) -> Cameras:
-    """A `Calibration` as the Cameras of cameras.json, views named `views` (index order)."""
-    source = calibration.report.focal_source
-    method = {"self-calibration": "self-calibration (absolute dual quadric, zero skew, unit aspect)",
-              "sweep": "focal length swept over fields of view, then adjusted where the views pin it down",
-              "EXIF, adjusted": "focal length from the photographs' EXIF as a start, then adjusted where the views "
-                                "pin it down"}.get(
-        source, f"focal length given ({source})")
-    extra = {"method": f"{method} + bundle adjustment", "focal_source": source,
-             "reprojection_rmse_px": float(calibration.rmse)}
-    if calibration.distortion is not None:
-        extra["distortion"] = {"model": "radial", "k": [float(k) for k in calibration.distortion]}
-    return Cameras(size, calibration.K, {v: View(calibration.R[i], calibration.t[i]) for i, v in enumerate(views)}, extra)
 
 
 def _points(calibration, tracks, size, params: ReconstructParams

@@ -25,7 +25,7 @@ from o3dface.labels import LABELS
 from o3dface.landmarks import find_landmarks
 from o3dface.landmarks.detect import detect_faces
 from o3dface.landmarks.refine import DEFINITIONS
-from o3dface.pipeline import load_images
+from o3dface.io import load_images
 
 
 def main(argv=None) -> int:

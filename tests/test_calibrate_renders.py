@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import contextlib
 import io
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -90,3 +92,22 @@ def test_calibrate_command_writes_the_cameras_and_their_uncertainty(render, tmp_
     std = written.extra["intrinsic_std_px"]
     assert std["cy"] > 10 * std["cx"], "yaw-only motion leaves the principal point's height undetermined"
     assert (tmp_path / "points.ply").is_file() and "reprojection RMSE" in capsys.readouterr().out
+
+
+def test_calibrate_command_starts_without_open3d_and_writes_the_points(render, tmp_path):
+    """`o3dface calibrate` needs no mesh: in a fresh interpreter it never loads Open3D (about
+    0.8 s of its start and 0.17 GiB), and points.ply, written without it, reads back in
+    Open3D as the calibration's points."""
+    import open3d as o3d
+    from o3dface.calib.stage import calibrate_tracks
+    truth, tracks, _, folder = render
+    calibration = calibrate_tracks(tracks, tuple(truth.size), ReconstructParams().calibration)
+    script = ("import sys\nfrom o3dface.cli import main\n"
+              f"code = main(['calibrate', {str(folder)!r}, '--out', {str(tmp_path / 'cameras.json')!r}])\n"
+              "print(code, 'open3d' in sys.modules)\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.stdout.split()[-2:] == ["0", "False"], done.stdout + done.stderr
+    written = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "points.ply")).points)
+    expected = calibration.points[np.isfinite(calibration.points).all(axis=1)]
+    assert written.shape == expected.shape
+    np.testing.assert_allclose(written, expected, atol=1e-9)

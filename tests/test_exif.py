@@ -6,12 +6,12 @@ import pytest
 
 from o3dface.calib import CalibrationParams, calibrate
 from o3dface.calib.simulate import SceneParams, make_scene
+from o3dface.calib.stage import calibration_warnings
 from o3dface.capture.conditions import CaptureConditions
 from o3dface.capture.synth import focal_35mm
 from o3dface.cli import main
 from o3dface.errors import DegenerateInputError, InputError
 from o3dface.io import exif_focal_px, image_files, read_cameras, read_image, write_image
-from o3dface.pipeline import calibration_warnings
 
 IMAGE = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
 

@@ -14,10 +14,10 @@ from o3dface.lens import distort, undistort
 from o3dface.calib.observations import ImageFrame
 from o3dface.calib.selfcalib import to_reference_frame
 from o3dface.calib.simulate import SceneParams, make_scene
+from o3dface.calib.stage import calibration_warnings
 from o3dface.cli import main
 from o3dface.errors import InputError
 from o3dface.io import Cameras, View, read_cameras
-from o3dface.pipeline import calibration_warnings
 
 
 def _through_lens(scene, k) -> Observations:

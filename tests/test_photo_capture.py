@@ -7,10 +7,10 @@ import pytest
 from o3dface.calib.calibrate import calibrate
 from o3dface.calib.observations import Observations
 from o3dface.calib.simulate import SceneParams, make_scene
+from o3dface.calib.stage import calibration_warnings
 from o3dface.errors import InputError
 from o3dface.features.points import Tracks
 from o3dface.features.tracking import static_tracks
-from o3dface.pipeline import calibration_warnings
 
 EYES_AND_MOUTH = {"right_eye_inner": (-20.0, 0.0), "left_eye_inner": (20.0, 0.0),
                   "mouth_right": (-30.0, 100.0), "mouth_left": (30.0, 100.0)}
@@ -178,7 +178,8 @@ def test_a_photo_like_capture_is_calibrated_closer_with_the_best_half_of_its_tra
     from o3dface.capture.synth import SynthParams, load_subject, make_dataset
     from o3dface.features.points import build_tracks
     from o3dface.io import read_cameras, read_features
-    from o3dface.pipeline import calibrate_tracks, load_images
+    from o3dface.calib.stage import calibrate_tracks
+    from o3dface.io import load_images
     capture = CaptureConditions(lighting=True, background="clutter", sensor_noise=2.0, jpeg_quality=90)
     make_dataset(load_subject("sample"), tmp_path, SynthParams(views=9, yaw_deg=40, noise_px=0.5,
                                                                size=(1024, 1024), capture=capture))

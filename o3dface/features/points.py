@@ -127,6 +127,13 @@ class TrackParams:
             raise InputError("TrackParams.s2", f"must be 'track' or 'match', got {self.s2!r}")
 
 
+FACE_TRACKS = TrackParams(matches=MatchParams(margin=0.45, quality=0.0003))
+"""The features of `reconstruct` and `o3dface calibrate`. With S2 matched (`s2 = "match"`),
+the corners are sought in the S1 hull grown by 0.45 (up onto the forehead and out to the
+face's sides) down to 3e-4 x the strongest response (low-texture skin); S2 tracking's own
+defaults reach further."""
+
+
 @dataclass(frozen=True)
 class TrackReport:
     """What `build_tracks` did: S1 and S2 reports (a TrackingReport or a MatchReport),

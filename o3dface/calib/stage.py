@@ -1,0 +1,92 @@
+"""The calibration stage as `reconstruct` and `o3dface calibrate` share it: the tracks'
+calibration with the lips and jaw held out, the photographs' EXIF focal length as a
+fallback, what the console says of it, and the Cameras of cameras.json it gives. Free of
+Open3D, so that `o3dface calibrate` starts without loading it.
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+from ..features.points import Tracks
+from ..io import Cameras, View, exif_focal_px
+from .calibrate import Calibration, CalibrationParams, calibrate
+
+
+def with_exif_focal(calibration: CalibrationParams, photo_files) -> CalibrationParams:
+    """`calibration` with the photographs' EXIF focal length (`io.exif_focal_px`) as its
+    fallback, where they carry one; not read when the focal length is given or a
+    fallback is already set."""
+    if calibration.focal_given or calibration.fallback_focal_px is not None:
+        return calibration
+    return replace(calibration, fallback_focal_px=exif_focal_px(photo_files))
+
+
+def describe_exif(calibration: CalibrationParams) -> str:
+    """The console's line for a fallback focal length (`with_exif_focal`)."""
+    return (f"the photographs' {calibration.fallback_source} gives a focal length of "
+            f"{calibration.fallback_focal_px:.1f} px: the start if the views refuse to self-calibrate")
+
+
+def describe_distortion(c: Calibration) -> str:
+    """The lens for the console: ', radial distortion k1 ... (±std)', or '' for a pinhole."""
+    if c.distortion is None:
+        return ""
+    (k1, k2), (s1, s2) = c.distortion, c.report.distortion_std
+    return f", radial distortion k1 {k1:+.4f} (±{s1:.4f})" + (f", k2 {k2:+.4f} (±{s2:.4f})" if k2 or s2 else "")
+
+
+def calibrate_tracks(tracks: Tracks, size: tuple[int, int], params: CalibrationParams) -> Calibration:
+    """The calibration of `tracks` (`features.build_tracks`) in images of `size` (w, h),
+    the lips and jaw (`Tracks.expression_tracks`) held out unless they turn out rigid:
+    the one place `reconstruct` and `o3dface calibrate` both calibrate through."""
+    return calibrate(tracks.observations(), size, params=params, suspect=tracks.expression_tracks())
+
+
+def calibration_warnings(calibration: Calibration, exif_focal: float | None = None) -> list[str]:
+    """What the user should know about a calibration that was accepted. Tracks of the lips
+    and jaw held out as not rigid with the rest mean a face that moved between the views
+    (talking): the rest then still moves a little with it, and the focal length comes out a
+    few per cent off (the photo preset on ict:1-3: 1.8-8 %, against 0.02-0.04 % for the
+    same captures without expressions), a bias its standard deviation does not show. A
+    self-calibration refused and replaced by the EXIF's focal length says so; one that
+    lands more than EXIF_DISAGREES from the EXIF's is named beside it; a lens distortion
+    asked for and not estimated says why."""
+    report, warnings = calibration.report, []
+    if report.refusal is not None:
+        how = ("started the bundle adjustment instead, which then pinned it down" if report.focal_source.endswith("adjusted")
+               else "was held instead")
+        warnings.append(f"self-calibration refused ({report.refusal}); the focal length of the photographs' EXIF "
+                        f"{how}: {calibration.K[0, 0]:.1f} px")
+    elif exif_focal is not None and report.focal_source == "self-calibration":
+        off = calibration.K[0, 0] / exif_focal - 1
+        if abs(off) > EXIF_DISAGREES:
+            warnings.append(f"the self-calibrated focal length, {calibration.K[0, 0]:.1f} px, is {100 * off:+.1f} % "
+                            f"from the EXIF's {exif_focal:.1f} px: if the EXIF is right, give --focal "
+                            f"{exif_focal:.1f}")
+    if report.lens_refusal is not None:
+        warnings.append(f"calibrated as a pinhole: {report.lens_refusal}")
+    if report.n_held_out:
+        warnings.append(f"{report.n_held_out} tracks of the lips and jaw moved apart from the rest of the head "
+                        "between the views (a talking subject?) and were left out of the calibration" +
+                        ("; the focal length may still be a few per cent off: give it with --focal PX or --fov DEG "
+                         "if it is known" if report.focal_source == "self-calibration" else ""))
+    return warnings
+
+
+EXIF_DISAGREES = 0.05  # phones round the 35 mm equivalent to a millimetre (26 mm: ±2 %)
+
+
+
+def calibrated_cameras(calibration, views: list[str], size) -> Cameras:
+    """A `Calibration` as the Cameras of cameras.json, views named `views` (index order)."""
+    source = calibration.report.focal_source
+    method = {"self-calibration": "self-calibration (absolute dual quadric, zero skew, unit aspect)",
+              "sweep": "focal length swept over fields of view, then adjusted where the views pin it down",
+              "EXIF, adjusted": "focal length from the photographs' EXIF as a start, then adjusted where the views "
+                                "pin it down"}.get(
+        source, f"focal length given ({source})")
+    extra = {"method": f"{method} + bundle adjustment", "focal_source": source,
+             "reprojection_rmse_px": float(calibration.rmse)}
+    if calibration.distortion is not None:
+        extra["distortion"] = {"model": "radial", "k": [float(k) for k in calibration.distortion]}
+    return Cameras(size, calibration.K, {v: View(calibration.R[i], calibration.t[i]) for i, v in enumerate(views)}, extra)
