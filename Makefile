@@ -6,10 +6,10 @@ APT_PKGS := libusb-1.0-0 libgl1 libegl1 libgomp1 libvulkan1 mesa-vulkan-drivers 
 GLTF_VALIDATOR := gltf-validator@2.0.0-dev.3.10
 DEMO_OUT ?= demo_out
 
-.PHONY: setup system-deps node-deps demo test bench clean
+.PHONY: setup system-deps node-deps bytecode demo test bench clean
 .DEFAULT_GOAL := demo
 
-setup: system-deps $(VENV)/.installed
+setup: system-deps $(VENV)/.installed bytecode
 
 # Debian libraries Open3D needs (and Mesa's CPU Vulkan driver for offscreen rendering);
 # chromium for the report's browser test.
@@ -27,6 +27,11 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e '.[test,bench,landmarks]'
 	$(PY) -m pip install -q --no-deps mediapipe==0.10.14
 	@touch $@
+
+# The package's bytecode, compiled ahead: an environment with PYTHONDONTWRITEBYTECODE set
+# would otherwise compile its modules again in every process (0.1-0.2 s a start).
+bytecode: $(VENV)/.installed
+	@$(PY) -m compileall -q o3dface bench
 
 # npm packages the tests use (the Khronos glTF validator), into the git-ignored .cache/.
 node-deps:
