@@ -26,7 +26,7 @@ from .calib.observations import Observations
 from .calib.stage import (calibrate_tracks, calibrated_cameras, calibration_warnings, describe_distortion, describe_exif,
                           with_exif_focal)
 from .errors import DegenerateInputError, InputError
-from .features.points import FACE_TRACKS, TrackParams, Tracks, build_tracks
+from .features.points import FACE_TRACKS, TrackParams, build_tracks
 from .filters.deform import DeformParams, deform
 from .filters.mouth import add_mouth_interior, load_mouth_interior
 from .filters.quality import make_mesh
@@ -53,7 +53,7 @@ class ReconstructParams:
     capture 0.0113 -> 0.0073 at 17 views, 0.0122 -> 0.0116 at 33; 9 views keep every
     point; 8° did worse on the plain 17 views, 0.0056); labelled: how S1 is
     triangulated from the calibrated cameras (`calib.labelled`); features: the tracking
-    (`features.FACE_TRACKS`).
+    (`features.points.FACE_TRACKS`).
     mouth_interior: the deformed head gets the inside of the mouth behind its lips
     (`filters.mouth`), which no view shows and a scan of a parted mouth has."""
     generic: str = "dense"

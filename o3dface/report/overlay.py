@@ -67,7 +67,6 @@ def overlay(scene: o3d.t.geometry.RaycastingScene, cameras: Cameras, view: str, 
     scale = min(1.0, params.max_side / max(w, h))
     small = (max(1, round(w * scale)), max(1, round(h * scale)))
     image = cv2.resize(photo, small, interpolation=cv2.INTER_AREA) if scale < 1.0 else photo.copy()
-    pose = cameras.views[view]
     outline = [resized_pixels(c, scale) for c in silhouette_contours(scene, cameras, view, small)]
     cv2.polylines(image, [np.rint(c * 16).astype(np.int32) for c in outline], True, OUTLINE, 1, cv2.LINE_AA, shift=4)
     projected = cameras.project(view, np.asarray(s1, float).reshape(-1, 3))
