@@ -3,6 +3,8 @@ exact landmark projections of a synthetic dataset, the sanity check on every nor
 dataset and on swapped labels, features.json's source, and the cv2 in use."""
 import importlib.metadata as metadata
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -192,6 +194,17 @@ def test_landmarks_command_writes_checked_detections_near_the_true_landmarks(ren
     detected = errors(lambda label, view: raw[view].xy[DEFINITIONS[label]])
     assert len(refined) >= 0.8 * sum(map(len, truth.points.values()))
     assert np.median(refined) <= np.median(detected) and np.median(refined) < 8.0
+
+
+def test_landmarks_command_starts_without_open3d(rendered_sample, tmp_path):
+    """Finding landmarks needs no mesh: in a fresh interpreter `o3dface landmarks` never
+    loads Open3D (about 1 s and 0.18 GB of its run)."""
+    script = ("import sys\nfrom o3dface.cli import main\n"
+              f"code = main(['landmarks', {str(rendered_sample)!r}, '--out', {str(tmp_path / 'f.json')!r}])\n"
+              "print(code, 'open3d' in sys.modules)\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.stdout.split()[-2:] == ["0", "False"], done.stdout + done.stderr
+    assert sorted(read_features(tmp_path / "f.json").points) == sorted(LABELS)
 
 
 class _Captured(InputError):
