@@ -200,8 +200,8 @@ def run_calibrate(args) -> int:
     from .calib.stage import (calibrate_tracks, calibrated_cameras, calibration_warnings, describe_distortion,
                               describe_exif, with_exif_focal)
     from .features.points import FACE_TRACKS, build_tracks
-    from .io import image_files, image_folder, jsonable, load_images, read_features, refuse_overwrite, write_cameras
-    from .io import write_point_cloud
+    from .io import (image_files, image_folder, jsonable, load_images, read_features, refuse_overwrite, write_cameras,
+                     write_point_cloud)
     settings = calibration_params(args, CalibrationParams())
     if args.free_principal_point:
         settings = replace(settings, bundle=replace(settings.bundle, free_principal_point=True))
@@ -407,11 +407,9 @@ def add_landmarks(commands) -> None:
 
 
 def run_landmarks(args) -> int:
-    from .io import refuse_overwrite, write_features
-    from .io import image_folder
+    from .io import image_folder, load_images, refuse_overwrite, write_features
     from .landmarks import check_s1
     from .landmarks.supply import detect_and_say
-    from .io import load_images
     refuse_overwrite(args.out, (args.dir,))
     features = detect_and_say(load_images(image_folder(args.dir)), say)
     check_s1(features, args.dir)

@@ -76,7 +76,6 @@ def calibration_warnings(calibration: Calibration, exif_focal: float | None = No
 EXIF_DISAGREES = 0.05  # phones round the 35 mm equivalent to a millimetre (26 mm: ±2 %)
 
 
-
 def calibrated_cameras(calibration, views: list[str], size) -> Cameras:
     """A `Calibration` as the Cameras of cameras.json, views named `views` (index order)."""
     source = calibration.report.focal_source
