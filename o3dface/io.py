@@ -610,23 +610,46 @@ def _errors_only():
 
 
 def _write_obj(path: Path, mesh, protect) -> Path:
-    """OBJ + MTL + texture, each renamed into place; the OBJ last, so it never names a missing file."""
+    """OBJ + MTL + texture, each renamed into place; the OBJ last, so it never names a missing
+    file. A single texture is encoded here by OpenCV, the OBJ and MTL written by Open3D
+    without it and the MTL then given its `map_Kd`: the same files, in half the time (a
+    1024² texture took Open3D's PNG writer 0.16 s of the OBJ's 0.29 s, OpenCV 0.02 s)."""
     import open3d as o3d
     refuse_overwrite(path, protect)
     make_output_folder(path.parent)
+    single = len(mesh.textures) == 1 and not mesh.textures[0].is_empty()
     with tempfile.TemporaryDirectory(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent) as tmpdir:
         staged = Path(tmpdir) / path.name
+        shape = o3d.geometry.TriangleMesh(mesh) if single else mesh
+        if single:
+            shape.textures = []
         with _errors_only():
-            written = o3d.io.write_triangle_mesh(str(staged), mesh, write_ascii=True)
+            written = o3d.io.write_triangle_mesh(str(staged), shape, write_ascii=True)
         if not written:
             raise OutputError(f"{path}: the mesh could not be written")
-        _name_textures(Path(tmpdir), path.stem)
+        if single:
+            _add_texture(Path(tmpdir), path.stem, np.asarray(mesh.textures[0]))
+        else:
+            _name_textures(Path(tmpdir), path.stem)
         companions = sorted(p for p in Path(tmpdir).iterdir() if p != staged)
         for p in companions:
             refuse_overwrite(path.parent / p.name, protect)
             os.replace(p, path.parent / p.name)
         os.replace(staged, path)
     return path
+
+
+def _add_texture(folder: Path, stem: str, texture: np.ndarray) -> None:
+    """`<stem>_texture.png`, upright as Open3D's own writer saves the image it holds bottom
+    row first, and its `map_Kd` line in the MTL of the one material."""
+    upright = np.ascontiguousarray(texture[::-1])
+    image = cv2.cvtColor(upright[..., :3], cv2.COLOR_RGB2BGR) if upright.ndim == 3 else upright
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:
+        raise OutputError(f"{folder / stem}: the texture could not be encoded as PNG")
+    (folder / f"{stem}_texture.png").write_bytes(buf.tobytes())
+    mtl = folder / f"{stem}.mtl"
+    mtl.write_text(mtl.read_text() + f"map_Kd {stem}_texture.png\n")
 
 
 def _name_textures(folder: Path, stem: str) -> None:

@@ -237,6 +237,23 @@ def test_obj_writes_its_material_and_texture(tmp_path):
     assert len(back.triangles) == 12 and back.has_textures()
 
 
+def test_the_obj_texture_is_the_image_open3d_itself_writes(tmp_path):
+    """The OBJ's single texture is encoded by OpenCV, not by Open3D: its pixels must be
+    what Open3D's own writer saves (upright, RGB), and the OBJ and MTL Open3D's."""
+    mesh = o3d.geometry.TriangleMesh.create_box(create_uv_map=True)
+    texture = np.random.default_rng(0).integers(0, 256, (16, 8, 3), dtype=np.uint8)
+    mesh.textures = [o3d.geometry.Image(texture)]
+    mesh.triangle_material_ids = o3d.utility.IntVector(np.zeros(len(mesh.triangles), np.int32))
+    io.write_mesh(tmp_path / "ours" / "head.obj", mesh)
+    (tmp_path / "open3d").mkdir()
+    assert o3d.io.write_triangle_mesh(str(tmp_path / "open3d" / "head.obj"), mesh, write_ascii=True)
+    theirs = np.asarray(o3d.io.read_image(str(tmp_path / "open3d" / "head_0.png")))
+    np.testing.assert_array_equal(np.asarray(o3d.io.read_image(str(tmp_path / "ours" / "head_texture.png"))), theirs)
+    assert (tmp_path / "ours" / "head.obj").read_bytes() == (tmp_path / "open3d" / "head.obj").read_bytes()
+    mtl = (tmp_path / "open3d" / "head.mtl").read_text().replace("head_0.png", "head_texture.png")
+    assert (tmp_path / "ours" / "head.mtl").read_text() == mtl
+
+
 def test_writing_a_textured_mesh_with_normals_prints_no_warning(tmp_path, capfd):
     """PLY cannot hold the texture nor OBJ the triangle normals: written knowingly, so
     Open3D's warnings about it would only clutter the console of every run."""
