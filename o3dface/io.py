@@ -640,16 +640,22 @@ def _write_obj(path: Path, mesh, protect) -> Path:
 
 
 def _add_texture(folder: Path, stem: str, texture: np.ndarray) -> None:
-    """`<stem>_texture.png`, upright as Open3D's own writer saves the image it holds bottom
-    row first, and its `map_Kd` line in the MTL of the one material."""
-    upright = np.ascontiguousarray(texture[::-1])
-    image = cv2.cvtColor(upright[..., :3], cv2.COLOR_RGB2BGR) if upright.ndim == 3 else upright
-    ok, buf = cv2.imencode(".png", image)
-    if not ok:
-        raise OutputError(f"{folder / stem}: the texture could not be encoded as PNG")
-    (folder / f"{stem}_texture.png").write_bytes(buf.tobytes())
+    """`<stem>_texture.png`, as Open3D's own writer saves it, and its `map_Kd` line in the
+    MTL of the one material."""
+    (folder / f"{stem}_texture.png").write_bytes(texture_png(texture, folder / stem))
     mtl = folder / f"{stem}.mtl"
     mtl.write_text(mtl.read_text() + f"map_Kd {stem}_texture.png\n")
+
+
+def texture_png(texture: np.ndarray, source=None) -> bytes:
+    """The PNG of a mesh texture as Open3D holds it (bottom row first, RGB): upright."""
+    upright = np.ascontiguousarray(texture[::-1])
+    if upright.ndim == 3 and upright.shape[2] >= 3:
+        upright = cv2.cvtColor(upright[..., :3], cv2.COLOR_RGB2BGR)
+    ok, data = cv2.imencode(".png", upright)
+    if not ok:
+        raise MeshError(source, "the texture could not be encoded as PNG")
+    return data.tobytes()
 
 
 def _name_textures(folder: Path, stem: str) -> None:

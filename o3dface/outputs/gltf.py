@@ -13,11 +13,11 @@ from __future__ import annotations
 import json
 import struct
 
-import cv2
 import numpy as np
 import open3d as o3d
 
 from ..errors import MeshError
+from ..io import texture_png
 
 _FLOAT, _UINT = 5126, 5125
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
@@ -58,19 +58,8 @@ def gltf_arrays(mesh: o3d.geometry.TriangleMesh) -> tuple[dict[str, np.ndarray],
         attributes["TEXCOORD_0"] = uv
     elif mesh.has_vertex_colors():
         attributes["COLOR_0"] = np.clip(np.asarray(mesh.vertex_colors)[source], 0.0, 1.0)
-    image = _texture_png(mesh) if textured else None
+    image = texture_png(next(np.asarray(t) for t in mesh.textures if not t.is_empty())) if textured else None
     return attributes, indices.astype(np.uint32), image
-
-
-def _texture_png(mesh) -> bytes:
-    texture = next(np.asarray(t) for t in mesh.textures if not t.is_empty())
-    upright = np.ascontiguousarray(texture[::-1])  # Open3D holds the bottom row first
-    if upright.ndim == 3 and upright.shape[2] >= 3:
-        upright = cv2.cvtColor(upright[..., :3], cv2.COLOR_RGB2BGR)
-    ok, data = cv2.imencode(".png", upright)
-    if not ok:
-        raise MeshError(None, "the texture could not be encoded as PNG")
-    return data.tobytes()
 
 
 def _pack(attributes: dict[str, np.ndarray], indices: np.ndarray, image: bytes | None) -> bytes:
