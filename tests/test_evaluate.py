@@ -89,13 +89,23 @@ def test_table1_skips_rays_that_pass_through_a_hole_in_the_scan(result):
     assert holed.table["eyes"] == pytest.approx(result.table["eyes"], rel=0.1)
 
 
-def test_icp_refinement_flatters_the_error(result):
-    """A front cap of a larger sphere, slid back, lies close to the smaller one:
-    the rigid refinement hides most of the radius gap."""
-    model, scan = sphere(R_MODEL, 60), sphere(R_SCAN, 60)
-    lm = landmarks(R_SCAN)
-    refined = evaluate(model, lm, scan, lm, params=EvaluationParams(samples=30_000, refine=True))
-    assert refined.scan_to_model.rms < 0.6 * result.scan_to_model.rms
+def test_icp_refinement_flatters_the_error():
+    """A model that is the scan moved 0.2 forward of the labels they share: the rigid
+    refinement slides it back and hides that error. (An ellipsoid, not a sphere: a sphere
+    leaves the ICP free to turn, and its multithreaded sums turned it 15° in one run of
+    many, which the alignment's label check then rightly refused.)"""
+    axes = np.array([1.0, 1.25, 0.8])
+
+    def ellipsoid(forward):
+        mesh = sphere(R_SCAN, 60)
+        mesh.vertices = o3d.utility.Vector3dVector(np.asarray(mesh.vertices) * axes + [0.0, 0.0, forward])
+        mesh.compute_triangle_normals()
+        return mesh
+    lm = {k: v * axes for k, v in landmarks(R_SCAN).items()}
+    plain, refined = (evaluate(ellipsoid(R_MODEL - R_SCAN), lm, ellipsoid(0.0), lm,
+                               params=EvaluationParams(samples=30_000, refine=refine)) for refine in (False, True))
+    assert refined.alignment_check.used == "icp" and refined.alignment_check.icp_rotation_deg < 0.5
+    assert refined.scan_to_model.rms < 0.1 * plain.scan_to_model.rms
 
 
 def test_model_errors_are_per_vertex(result):
