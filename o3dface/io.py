@@ -620,8 +620,9 @@ def _write_obj(path: Path, mesh, protect) -> Path:
     single = len(mesh.textures) == 1 and not mesh.textures[0].is_empty()
     with tempfile.TemporaryDirectory(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent) as tmpdir:
         staged = Path(tmpdir) / path.name
-        shape = o3d.geometry.TriangleMesh(mesh) if single else mesh
-        if single:
+        shape = mesh
+        if single:  # the same mesh without its texture, which `_add_texture` writes
+            shape = o3d.geometry.TriangleMesh(mesh)
             shape.textures = []
         with _errors_only():
             written = o3d.io.write_triangle_mesh(str(staged), shape, write_ascii=True)
@@ -672,21 +673,16 @@ def write_point_cloud(path: str | Path, points: np.ndarray, colors: np.ndarray |
     """(n, 3) points (and (n, 3) colours in [0, 1]) -> a binary PLY point cloud, atomically
     (written here, not through Open3D, so that `o3dface calibrate` never loads it)."""
     points = np.asarray(points, float).reshape(-1, 3)
-    fields = [(axis, "<f8") for axis in "xyz"]
+    columns, fields = list(points.T), [(axis, "<f8", "double") for axis in "xyz"]
     if colors is not None:
         colors = np.asarray(colors, float).reshape(-1, 3)
         if len(colors) != len(points):
             raise ValueError(f"{len(colors)} colours for {len(points)} points")
-        fields += [(channel, "u1") for channel in ("red", "green", "blue")]
-    rows = np.empty(len(points), dtype=fields)
-    for i, axis in enumerate("xyz"):
-        rows[axis] = points[:, i]
-    if colors is not None:
-        for i, channel in enumerate(("red", "green", "blue")):
-            rows[channel] = np.clip(np.rint(colors[:, i] * 255), 0, 255)
-    header = "".join(["ply\nformat binary_little_endian 1.0\n", f"element vertex {len(points)}\n",
-                      *(f"property {'double' if kind == '<f8' else 'uchar'} {name}\n" for name, kind in fields),
-                      "end_header\n"])
+        columns += list(np.clip(np.rint(colors * 255), 0, 255).T)
+        fields += [(channel, "u1", "uchar") for channel in ("red", "green", "blue")]
+    rows = np.rec.fromarrays(columns, dtype=[(name, kind) for name, kind, _ in fields])
+    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(points)}\n"
+              + "".join(f"property {ply} {name}\n" for name, _, ply in fields) + "end_header\n")
     with atomic_path(path, protect) as tmp:
         Path(tmp).write_bytes(header.encode("ascii") + rows.tobytes())
     return Path(path)

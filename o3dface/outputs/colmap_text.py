@@ -95,7 +95,8 @@ def _images_text(cameras: Cameras, names, view, track, xy) -> str:
         qx, qy, qz, qw = Rotation.from_matrix(pose.R).as_quat()
         lines.append(" ".join(_num(v) for v in (i + 1, qw, qx, qy, qz, *pose.t)) + f" 1 {name}")
         a, b = bounds[i], bounds[i + 1]
-        lines.append(" ".join(f"{x} {y} {p}" for x, y, p in zip(*_texts(colmap_xy[a:b].T), _texts(track[a:b] + 1))))
+        xs, ys = map(_texts, colmap_xy[a:b].T)
+        lines.append(" ".join(f"{x} {y} {p}" for x, y, p in zip(xs, ys, _texts(track[a:b] + 1))))
     return "\n".join(lines) + "\n"
 
 
@@ -107,8 +108,8 @@ def _points_text(points, labelled: int, view, track, slot, errors) -> str:
     lines = ["# 3D point list with one line of data per point:",
              "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
              f"# Number of points: {len(points)}"]
-    pairs = [f"{v} {s}" for v, s in zip(*_texts(np.stack([view[by_point] + 1, slot[by_point]])))]
-    xs, ys, zs = _texts(points.T)
+    pairs = [f"{v} {s}" for v, s in zip(_texts(view[by_point] + 1), _texts(slot[by_point]))]
+    xs, ys, zs = map(_texts, points.T)
     for i, (x, y, z, error) in enumerate(zip(xs, ys, zs, _texts(rms))):
         colour = S1_COLOUR if i < labelled else S2_COLOUR
         lines.append(f"{i + 1} {x} {y} {z} {colour[0]} {colour[1]} {colour[2]} {error} "
@@ -116,11 +117,9 @@ def _points_text(points, labelled: int, view, track, slot, errors) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _texts(values: np.ndarray):
-    """Each number of an array (or of each row of a 2D one) as `_num` writes it, formatted
-    by Python's own float repr in C (`map` over `tolist`), not one call a number."""
-    if values.ndim > 1:
-        return [_texts(row) for row in values]
+def _texts(values: np.ndarray) -> list[str]:
+    """Each number of a 1D array as `_num` writes it, by Python's own float repr in C (`map`
+    over `tolist`), not one call a number."""
     return list(map(repr if values.dtype.kind == "f" else str, values.tolist()))
 
 
