@@ -196,6 +196,32 @@ def test_landmarks_command_writes_checked_detections_near_the_true_landmarks(ren
     assert np.median(refined) <= np.median(detected) and np.median(refined) < 8.0
 
 
+def test_a_view_missed_at_the_usual_confidence_is_searched_again(subjects, tmp_path):
+    """ict:2 turned 40° (the last view of the standard capture): the face detector scores it
+    below its usual 0.5; searched again at a lower confidence where the other view's head
+    is, its face is found, turned the right way, with the labels near the true ones."""
+    pytest.importorskip("mediapipe")
+    from o3dface.landmarks import detect
+    from o3dface.landmarks.refine import DEFINITIONS
+    make_dataset(subjects["ict:2"], tmp_path, SynthParams(views=2, yaw_deg=40, size=(1024, 1024), noise_px=0))
+    images = {p.name: read_image(p) for p in sorted((tmp_path / "images").glob("*.png"))}
+    assert sorted(detect._detect(images, detect.CONFIDENCE)) == ["view_00.png"]
+    found = detect.detect_faces(images)
+    assert sorted(found) == ["view_00.png", "view_01.png"]
+    turned, truth = found["view_01.png"], read_features(tmp_path / "features.json")
+    errors = [np.linalg.norm(turned.xy[DEFINITIONS[label]] - per_view["view_01.png"])
+              for label, per_view in truth.points.items() if "view_01.png" in per_view]
+    assert np.median(errors) < 25.0 and abs(turned.yaw_deg - 40.0) < 10.0
+
+
+def test_a_face_found_away_from_the_other_views_heads_is_not_taken():
+    from o3dface.landmarks.detect import Detection, _where_the_head_is
+    rng = np.random.default_rng(0)
+    heads = [Detection(rng.uniform([400, 300], [600, 700], (478, 2)), np.zeros(478), 0.0) for _ in range(3)]
+    assert _where_the_head_is(Detection(heads[0].xy + [30, -20], np.zeros(478), 0.0), heads)
+    assert not _where_the_head_is(Detection(heads[0].xy + [300, 0], np.zeros(478), 0.0), heads)
+
+
 def test_landmarks_command_starts_without_open3d(rendered_sample, tmp_path):
     """Finding landmarks needs no mesh: in a fresh interpreter `o3dface landmarks` never
     loads Open3D (about 1 s and 0.18 GB of its run)."""

@@ -42,22 +42,50 @@ def detector_version() -> str:
                                       "(`make setup` installs mediapipe 0.10.14)") from None
 
 
+# Detection confidences: the face detector scores rendered and photographed heads at
+# 0.57-0.76 at yaws up to 35° and below 0.5 from about 40° on (ict:2, 9 views ±40°, 1024²:
+# no face in the last view at 0.5, found at 0.3). A view missed at CONFIDENCE is searched
+# again at RETRY_CONFIDENCE, and what that finds is kept only where the other views put
+# the head (`_where_the_head_is`), so that a face-like patch of the room is not taken.
+CONFIDENCE = 0.5
+RETRY_CONFIDENCE = 0.2
+
+
 def detect_faces(images: dict) -> dict[str, Detection]:
     """{view: (h, w, 3) uint8 RGB} -> {view: Detection} for the views where a face was
-    found (one face a view, the most confident). One detector serves every view."""
+    found (one face a view, the most confident). A view missed at the detector's usual
+    confidence is searched again at a lower one where other views found the head."""
     detector_version()
+    found = _detect(images, CONFIDENCE)
+    missed = {name: images[name] for name in images if name not in found}
+    if found and missed:
+        found.update({name: detection for name, detection in _detect(missed, RETRY_CONFIDENCE).items()
+                      if _where_the_head_is(detection, found.values())})
+    return dict(sorted(found.items()))
+
+
+def _detect(images: dict, confidence: float) -> dict[str, Detection]:
+    """One face mesh (detection confidence `confidence`) over every view of `images`."""
     found = {}
     with _quiet(), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # protobuf's deprecation notices inside mediapipe
         from mediapipe.python.solutions.face_mesh import FaceMesh
         with FaceMesh(static_image_mode=True, max_num_faces=1, refine_landmarks=True,
-                      min_detection_confidence=0.5) as mesh:
+                      min_detection_confidence=confidence) as mesh:
             for name in sorted(images):
                 image = np.ascontiguousarray(images[name], dtype=np.uint8)
                 result = mesh.process(image)
                 if result.multi_face_landmarks:
                     found[name] = _detection(result.multi_face_landmarks[0].landmark, image.shape)
     return found
+
+
+def _where_the_head_is(detection: Detection, others) -> bool:
+    """Whether `detection`'s centre lies within the box that holds every face of `others`
+    (the head turns in place: its position in the frame moves little)."""
+    points = np.vstack([other.xy for other in others])
+    return bool(np.all((detection.xy.mean(axis=0) >= points.min(axis=0))
+                       & (detection.xy.mean(axis=0) <= points.max(axis=0))))
 
 
 @contextlib.contextmanager
