@@ -222,6 +222,43 @@ def test_a_face_found_away_from_the_other_views_heads_is_not_taken():
     assert not _where_the_head_is(Detection(heads[0].xy + [300, 0], np.zeros(478), 0.0), heads)
 
 
+@pytest.mark.parametrize("last_yaw, left_out", [(60.0, []), (35.0, ["view_08.png"]), (50.0, [])])
+def test_an_end_view_found_turned_less_than_the_turn_puts_it_is_left_out(subjects, last_yaw, left_out):
+    """Detections at the exact landmarks of 9 views over ±60° with their true yaws, the
+    last view's yaw as the face mesh reports a bad fit (35°: 25° short of the turn's
+    line) or a merely saturated one (50°): only the first is left out."""
+    from o3dface.landmarks.detect import Detection
+    from o3dface.landmarks.refine import DEFINITIONS, LandmarkParams, _turned_back
+    params = SynthParams(views=9, yaw_deg=60, size=(1024, 1024))
+    subject = subjects["sample"]
+    cameras = dataset_cameras(subject.landmarks, subject.scan, params)
+    yaws = dict(zip(sorted(cameras.views), np.linspace(-60, 60, 9)))
+    yaws["view_08.png"] = last_yaw
+    detections = {}
+    for view, yaw in yaws.items():  # the face mesh places hidden points too
+        xy = np.zeros((478, 2))
+        xy[[DEFINITIONS[label] for label in LABELS]] = cameras.project(view, np.array([subject.landmarks.points[label]
+                                                                                     for label in LABELS]))
+        detections[view] = Detection(xy, np.zeros(478), float(yaw))
+    assert _turned_back(detections, params.size, LandmarkParams()) == left_out
+
+
+def test_a_face_fitted_less_turned_than_the_head_is_left_out_of_the_detections(subjects, tmp_path):
+    """The sample turned to 60°: the face mesh fits a face turned 35°, its points 90-120 px
+    off; that view is left out and what is kept lies near the true landmarks."""
+    pytest.importorskip("mediapipe")
+    from o3dface.landmarks import find_landmarks
+    make_dataset(subjects["sample"], tmp_path, SynthParams(views=5, yaw_deg=60, size=(1024, 1024), noise_px=0))
+    images = {p.name: read_image(p) for p in sorted((tmp_path / "images").glob("*.png"))}
+    found, report = find_landmarks(images)
+    assert report.turned_back == ["view_04.png"]
+    truth = read_features(tmp_path / "features.json")
+    errors = [np.linalg.norm(xy - truth.points[label][view]) for label, per_view in found.points.items()
+              for view, xy in per_view.items() if view in truth.points.get(label, {})]
+    assert all(view != "view_04.png" for per_view in found.points.values() for view in per_view)
+    assert max(errors) < 40.0
+
+
 def test_landmarks_command_starts_without_open3d(rendered_sample, tmp_path):
     """Finding landmarks needs no mesh: in a fresh interpreter `o3dface landmarks` never
     loads Open3D (about 1 s and 0.18 GB of its run)."""

@@ -20,6 +20,7 @@ import numpy as np
 
 from ..errors import DegenerateInputError, InputError
 from ..features.points import ClickParams, refine_clicks_report
+from ..features.view_order import turning_order
 from ..io import Features
 from ..labels import LABELS
 from .detect import DETECTOR, detect_faces, detector_version
@@ -45,27 +46,37 @@ class LandmarkParams:
     for clicks (measured on the sample, ict:2, ict:3, ict:5: median error 5.2, 5.0, 7.7,
     7.2 px with this; 6.5, 8.8, 10.8, 9.5 px unrefined; 7.3, 9.5, 3.8, 7.7 px moved to
     the reference view's match instead of chained). outlier_px: a detection farther than
-    this from its refined track is replaced by the track's position there."""
+    this from its refined track is replaced by the track's position there.
+    shortfall_deg: a view at an end of the turn whose estimated yaw falls short of the
+    turn's line by more than this is left out: past about 55° the face mesh may fit a
+    face less turned than the head (the sample turned 60°: estimated 35° where the line
+    of the other views gives 63°, its points 90-120 px off; 9 views of it over ±60°
+    failed to calibrate on them). Measured on 21 captures of 9-33 views over ±40° and
+    ±60°: no other view left out (ict:2 at 60°: 56° for 63°, 42 px off, kept)."""
     hide_deg: dict = field(default_factory=lambda: {"eye_inner": 25.0, "mouth": 35.0, "eye_outer": 50.0})
     refine: ClickParams = ClickParams(mode="chain", search_px=20, click_sigma_px=4.0, match_sigma_px=0.5,
                                       min_ncc=0.6)
     outlier_px: float = 8.0
+    shortfall_deg: float = 15.0
 
     def check(self) -> None:
         if set(self.hide_deg) != {"eye_inner", "mouth", "eye_outer"} or min(self.hide_deg.values()) <= 0:
             raise InputError("LandmarkParams.hide_deg", "needs positive eye_inner, mouth and eye_outer angles")
-        if self.outlier_px <= 0:
-            raise InputError("LandmarkParams.outlier_px", f"must be positive, got {self.outlier_px}")
+        if self.outlier_px <= 0 or self.shortfall_deg <= 0:
+            raise InputError("LandmarkParams", f"outlier_px and shortfall_deg must be positive, got "
+                                               f"{self.outlier_px} and {self.shortfall_deg}")
         self.refine.check()
 
 
 @dataclass(frozen=True)
 class LandmarkReport:
-    """found: views with a face; missed: views without; yaw_deg {view: estimate};
-    replaced [(label, view)] detections replaced by their track; moved_px (k,) how far
-    refinement moved each detection; seconds {step: s}."""
+    """found: views with a face; missed: views without; turned_back: views left out
+    whose face was found turned less than the turn puts it; yaw_deg {view: estimate}; replaced
+    [(label, view)] detections replaced by their track; moved_px (k,) how far refinement
+    moved each detection; seconds {step: s}."""
     found: list
     missed: list
+    turned_back: list
     yaw_deg: dict
     replaced: list
     moved_px: np.ndarray
@@ -84,17 +95,13 @@ def find_landmarks(images: dict, params: LandmarkParams = LandmarkParams()) -> t
         raise DegenerateInputError("images", f"a face was found in {len(detections)} of {len(images)} views "
                                              f"({', '.join(sorted(detections)) or 'none'}); need two or more")
     h, w = next(iter(images.values())).shape[:2]
-    raw = {}
-    for label in LABELS:
-        per_view = {v: np.clip(d.xy[DEFINITIONS[label]], -0.5, [w - 0.5, h - 0.5]) for v, d in detections.items()
-                    if _visible(label, d.yaw_deg, params.hide_deg)}
-        if len(per_view) >= 2:
-            raw[label] = per_view
-    features = Features((w, h), raw)
+    turned_back = _turned_back(detections, (w, h), params)
+    detections = {v: d for v, d in detections.items() if v not in turned_back}
+    features = _labelled(detections, (w, h), params)
     refined, click_report = refine_clicks_report(images, features, params=params.refine)
     refined, replaced = _replace_outliers(images, features, refined, params)
     source = {"detector": DETECTOR, "version": detector_version()}
-    report = LandmarkReport(sorted(detections), missed, {v: d.yaw_deg for v, d in detections.items()}, replaced,
+    report = LandmarkReport(sorted(detections), missed, turned_back, {v: d.yaw_deg for v, d in detections.items()}, replaced,
                             click_report.moved_px,
                             {"detect": detected - clock, "refine": time.perf_counter() - detected})
     return replace(refined, source=source), report
@@ -111,6 +118,46 @@ def complete_features(given: Features, found: Features) -> tuple[Features, list]
     points = {**given.points, **{label: found.points[label] for label in taken}}
     source = {**found.source, "labels": taken}
     return Features(given.size, points, source), taken
+
+
+def _labelled(detections: dict, size, params: LandmarkParams) -> Features:
+    """The nine labels' detector points in the views that can see them (labels seen in
+    fewer than two views left out)."""
+    w, h = size
+    raw = {}
+    for label in LABELS:
+        per_view = {v: np.clip(d.xy[DEFINITIONS[label]], -0.5, [w - 0.5, h - 0.5]) for v, d in detections.items()
+                    if _visible(label, d.yaw_deg, params.hide_deg)}
+        if len(per_view) >= 2:
+            raw[label] = per_view
+    return Features(size, raw)
+
+
+def _turned_back(detections: dict, size, params: LandmarkParams) -> list:
+    """The views at the ends of the turn (`features.view_order`, from the detections)
+    whose estimated yaw falls short of the turn's line (a Theil-Sen fit of yaw against
+    the position along the turn) by more than shortfall_deg, outermost first: the line
+    is refitted after each view left out."""
+    order = turning_order(_labelled(detections, size, params), sorted(detections))
+    yaw = np.array([detections[v].yaw_deg for v in order])
+    back = []
+    while len(order) > 3:
+        slope, line = _turn_line(yaw)
+        ends = np.sign(slope) * (yaw[[0, -1]] - line[[0, -1]]) * [-1, 1]  # < 0: turned less than the line
+        if ends.min() >= -params.shortfall_deg:
+            break
+        end = int(np.argmin(ends)) * (len(order) - 1)
+        back.append(order.pop(end))
+        yaw = np.delete(yaw, end)
+    return back
+
+
+def _turn_line(yaw: np.ndarray) -> tuple[float, np.ndarray]:
+    """(the median slope of yaw over the position along the turn, the line's yaw at each position)."""
+    i, j = np.triu_indices(len(yaw), 1)
+    slope = float(np.median((yaw[j] - yaw[i]) / (j - i)))
+    position = np.arange(len(yaw))
+    return slope, np.median(yaw - slope * position) + slope * position
 
 
 def _visible(label: str, yaw_deg: float, hide_deg: dict) -> bool:

@@ -33,6 +33,9 @@ def detect_and_say(photos: dict, say: Callable[[str], None]) -> Features:
     """The detected S1 set (`refine.find_landmarks`), with one line on what was found."""
     features, report = find_landmarks(photos)
     missed = f"; no face in {', '.join(report.missed)}" if report.missed else ""
+    if report.turned_back:
+        missed += (f"; {', '.join(report.turned_back)} left out: the face found there is turned less "
+                   f"than the other views put it (a fit of a less turned face)")
     say(f"[landmarks] {features.source['detector']} {features.source['version']}: a face in "
         f"{len(report.found)}/{len(photos)} views, {len(features.points)} labels, "
         f"{sum(map(len, features.points.values()))} points ({sum(report.seconds.values()):.1f} s){missed}")
