@@ -70,10 +70,10 @@ class LandmarkParams:
 
 @dataclass(frozen=True)
 class LandmarkReport:
-    """found: views with a face; missed: views without; turned_back: views left out
-    whose face was found turned less than the turn puts it; yaw_deg {view: estimate}; replaced
-    [(label, view)] detections replaced by their track; moved_px (k,) how far refinement
-    moved each detection; seconds {step: s}."""
+    """found: views with a face kept; missed: views without; turned_back: views left
+    out, their face found turned less than the turn puts them; yaw_deg {view: estimate};
+    replaced [(label, view)] detections replaced by their track; moved_px (k,) how far
+    refinement moved each detection; seconds {step: s}."""
     found: list
     missed: list
     turned_back: list
@@ -101,8 +101,8 @@ def find_landmarks(images: dict, params: LandmarkParams = LandmarkParams()) -> t
     refined, click_report = refine_clicks_report(images, features, params=params.refine)
     refined, replaced = _replace_outliers(images, features, refined, params)
     source = {"detector": DETECTOR, "version": detector_version()}
-    report = LandmarkReport(sorted(detections), missed, turned_back, {v: d.yaw_deg for v, d in detections.items()}, replaced,
-                            click_report.moved_px,
+    report = LandmarkReport(sorted(detections), missed, turned_back, {v: d.yaw_deg for v, d in detections.items()},
+                            replaced, click_report.moved_px,
                             {"detect": detected - clock, "refine": time.perf_counter() - detected})
     return replace(refined, source=source), report
 
