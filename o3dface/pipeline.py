@@ -34,7 +34,7 @@ from .head import load_generic
 from .io import Cameras, Features, image_files, load_images, read_features
 from .labels import BAND_BOUNDARIES, LABELS
 from .landmarks.sanity import check_s1
-from .landmarks.surface import nose_tip_on_points
+from .landmarks.surface import nose_tip_on_points, nose_tip_start
 from .texture import TextureParams, cylindrical_texture
 from .transforms import Similarity
 
@@ -121,7 +121,10 @@ def reconstruct(images, features, generic: str | None = None, *,
         say(f"warning: {warning}")
     cameras = calibrated_cameras(calibration, tracks.views, _size(photos))
     s1, s2, sightings = _points(calibration, tracks, _size(photos), params)
-    s1, placed = _detected_on_surface(s1, s2, cameras, clicks)
+    s1, placed, tip_warnings = _nose_tip_on_surface(s1, s2, cameras, clicks)
+    for warning in tip_warnings:
+        say(f"warning: {warning}")
+    warnings = warnings + tip_warnings
     deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px, params.min_s2_angle_deg,
                                    params.labelled, params.mouth_interior),
                    lambda: _deform(generic_head, s1, s2, params.deform, params.mouth_interior), _describe_deformation)
@@ -194,14 +197,24 @@ def _points(calibration, tracks, size, params: ReconstructParams
     return s1, X[keep], Observations(seen.view[used], index[seen.track[used]], seen.xy[used])
 
 
-def _detected_on_surface(s1, s2, cameras: Cameras, clicks: Features) -> tuple[dict, dict]:
-    """S1 with a detected nose tip moved onto the S2 points (`landmarks.surface`), and
-    {label: distance moved} for what moved; clicked labels stay as triangulated."""
+def _nose_tip_on_surface(s1, s2, cameras: Cameras, clicks: Features) -> tuple[dict, dict, list]:
+    """S1 with a detected nose tip moved onto the S2 points (`landmarks.surface`), or with
+    one that was not reconstructed (its sightings too far apart: the deformation needs it)
+    found there; {label: distance moved} for a moved tip; warnings. A reconstructed
+    clicked tip stays as triangulated."""
+    centres = np.array([view.centre for view in cameras.views.values()])
+    start = nose_tip_start(s1)
+    if "nose_tip" not in s1 and start is not None:
+        found, moved = nose_tip_on_points({**s1, "nose_tip": start}, s2, centres)
+        if moved is None:
+            return s1, {}, []
+        return found, {}, ["the nose tip's sightings lay too far apart to reconstruct it; it was placed on the "
+                           "face's points instead (the most forward ones between the eyes and the mouth)"]
     source = clicks.source or {}
     if "detector" not in source or "nose_tip" not in source.get("labels", LABELS):
-        return s1, {}
-    placed, moved = nose_tip_on_points(s1, s2, np.array([view.centre for view in cameras.views.values()]))
-    return placed, ({} if moved is None else {"nose_tip": moved})
+        return s1, {}, []
+    placed, moved = nose_tip_on_points(s1, s2, centres)
+    return placed, ({} if moved is None else {"nose_tip": moved}), []
 
 
 def triangulation_angles(points: np.ndarray, R: np.ndarray, t: np.ndarray, sightings: Observations) -> np.ndarray:

@@ -167,6 +167,15 @@ def test_the_nose_tip_stays_without_points_near_it_or_a_label_the_face_s_directi
     assert nose_tip_on_points(without_mouth, s2, centres) == (without_mouth, None)
 
 
+def test_a_nose_tip_not_reconstructed_is_found_from_between_the_eyes_and_the_mouth():
+    from o3dface.landmarks.surface import nose_tip_on_points, nose_tip_start
+    s1, s2 = _face_with_a_nose(np.random.default_rng(2))
+    start = nose_tip_start(s1)
+    assert start is not None and nose_tip_start({k: v for k, v in s1.items() if k != "mouth_right"}) is None
+    placed, _ = nose_tip_on_points({**s1, "nose_tip": start}, s2, np.array([[0.0, 0.0, 10.0]]))
+    assert np.linalg.norm(placed["nose_tip"] - [0.0, -1.0, 2.0]) < 0.1
+
+
 # ---------------------------------------------------------------- the detector
 @pytest.fixture(scope="module")
 def rendered_sample(tmp_path_factory, subjects):

@@ -8,7 +8,7 @@ import pytest
 
 from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.evaluation.scan import EvaluationParams, evaluate
-from o3dface.io import read_cameras, read_image, read_landmarks, read_mesh
+from o3dface.io import Features, read_cameras, read_features, read_image, read_landmarks, read_mesh
 from o3dface.pipeline import ReconstructParams, reconstruct, write_outputs
 from o3dface.texture import TextureParams
 from o3dface.transforms import fit_similarity
@@ -193,3 +193,24 @@ def test_a_view_without_any_labelled_point_is_left_out_and_said(run):
     result = reconstruct(root / "ds" / "images", kept, params=PARAMS, progress=messages.append)
     assert sorted(result.cameras.views) == sorted(v for v in clicks.views() if v != dropped)
     assert any(dropped in m and "left out" in m for m in messages)
+
+
+def test_a_nose_tip_whose_clicks_disagree_is_found_on_the_face_s_points(run):
+    """Nose-tip clicks scattered 25-40 px in every view: the tip is not reconstructed
+    from them (the deformation, which needs it, failed on that); it is placed on the S2
+    points, with a warning, near where the good clicks put it."""
+    root, good, *_ = run
+    clicks = read_features(root / "ds" / "features.json")
+    rng = np.random.default_rng(3)
+    angle = rng.uniform(0, 2 * np.pi, len(clicks.points["nose_tip"]))
+    offsets = rng.uniform(25, 40, len(angle))[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
+    scattered = {view: xy + offset for (view, xy), offset in zip(clicks.points["nose_tip"].items(), offsets)}
+    messages = []
+    result = reconstruct(root / "ds" / "images", Features(clicks.size, {**clicks.points, "nose_tip": scattered}),
+                         params=PARAMS, progress=messages.append)
+    assert any("nose tip's sightings lay too far apart" in w for w in result.report["warnings"])
+    assert any(m.startswith("warning: the nose tip") for m in messages)
+    others = [label for label in good.s1 if label != "nose_tip"]
+    to_good = fit_similarity(np.array([result.s1[k] for k in others]), np.array([good.s1[k] for k in others]))
+    eyes = np.linalg.norm(good.s1["left_eye_outer"] - good.s1["right_eye_outer"])
+    assert np.linalg.norm(to_good.apply(result.s1["nose_tip"][None])[0] - good.s1["nose_tip"]) < 0.1 * eyes

@@ -1,4 +1,5 @@
-"""A detected nose tip placed on the reconstructed face points instead of triangulated.
+"""A detected nose tip placed on the reconstructed face points instead of triangulated,
+and one that was not reconstructed at all found there.
 
 On a face whose photographs show little shading the detector's nose tip wanders by tens
 of pixels from view to view, and its triangulation lands far in front of or behind the
@@ -13,6 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 
 _FACE = ("right_eye_outer", "left_eye_outer", "mouth_right", "mouth_left", "nose_tip")
+
+#: How far the nose tip lies from the outer eye corners' midpoint towards the mouth
+#: corners', over that distance (the sample 0.61, ict:1-3 0.53-0.59).
+TIP_DOWN_THE_FACE = 0.57
 
 
 @dataclass(frozen=True)
@@ -63,3 +68,12 @@ def nose_tip_on_points(s1: dict[str, np.ndarray], s2: np.ndarray, camera_centres
         return s1, None
     tip = s2[near[np.argsort(along[near])[-params.top:]]].mean(axis=0)
     return {**s1, "nose_tip": tip}, float(np.linalg.norm(tip - s1["nose_tip"]))
+
+
+def nose_tip_start(s1: dict[str, np.ndarray]) -> np.ndarray | None:
+    """(3,) where to look for a nose tip that was not reconstructed: TIP_DOWN_THE_FACE of
+    the way from the outer eye corners' midpoint to the mouth corners'; None without them."""
+    if any(label not in s1 for label in _FACE[:4]):
+        return None
+    eyes = (s1["right_eye_outer"] + s1["left_eye_outer"]) / 2
+    return eyes + TIP_DOWN_THE_FACE * ((s1["mouth_right"] + s1["mouth_left"]) / 2 - eyes)
