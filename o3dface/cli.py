@@ -198,7 +198,7 @@ def run_calibrate(args) -> int:
     from dataclasses import replace
     from .calib.calibrate import CalibrationParams
     from .calib.stage import (calibrate_tracks, calibrated_cameras, calibration_warnings, describe_distortion,
-                              describe_exif, with_exif_focal)
+                              describe_exif, unfitted_views, with_exif_focal, without_views)
     from .features.points import FACE_TRACKS, build_tracks
     from .io import (image_files, image_folder, jsonable, load_images, read_features, refuse_overwrite, write_cameras,
                      write_point_cloud)
@@ -218,6 +218,10 @@ def run_calibrate(args) -> int:
         print(describe_exif(settings), file=sys.stderr)
     tracks = build_tracks(photos, clicks, FACE_TRACKS)
     calibration = calibrate_tracks(tracks, tuple(size), settings)
+    while unfitted := unfitted_views(calibration, tracks):
+        photos, clicks = without_views(photos, clicks, unfitted, lambda line: print(line, file=sys.stderr))
+        tracks = build_tracks(photos, clicks, FACE_TRACKS)
+        calibration = calibrate_tracks(tracks, tuple(size), settings)
     warnings = calibration_warnings(calibration, exif)
     for warning in warnings:
         print(f"warning: {warning}", file=sys.stderr)

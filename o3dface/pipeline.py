@@ -24,7 +24,7 @@ from .calib.calibrate import CalibrationParams
 from .calib.labelled import LabelledParams, triangulate_labelled
 from .calib.observations import Observations
 from .calib.stage import (calibrate_tracks, calibrated_cameras, calibration_warnings, describe_distortion, describe_exif,
-                          with_exif_focal)
+                          unfitted_views, with_exif_focal, without_views)
 from .errors import DegenerateInputError, InputError
 from .features.points import FACE_TRACKS, TrackParams, build_tracks
 from .filters.deform import DeformParams, deform
@@ -116,6 +116,10 @@ def reconstruct(images, features, generic: str | None = None, *,
                       lambda: calibrate_tracks(tracks, _size(photos), params.calibration),
                       lambda c: f"K f={c.K[0, 0]:.1f} px (from the {c.report.focal_source}), RMSE {c.rmse:.2f} px, "
                                 f"{c.report.n_points} points" + describe_distortion(c))
+    unfitted = unfitted_views(calibration, tracks)
+    if unfitted:
+        return reconstruct(*without_views(photos, clicks, unfitted, say), params=params, cache_dir=cache_dir,
+                           resume=resume, progress=say)
     warnings = calibration_warnings(calibration, exif)
     for warning in warnings:
         say(f"warning: {warning}")

@@ -268,6 +268,27 @@ def test_a_face_fitted_less_turned_than_the_head_is_left_out_of_the_detections(s
     assert max(errors) < 40.0
 
 
+def test_without_clicks_at_60_degrees_every_camera_written_turns_as_the_head_did(subjects, tmp_path, capsys):
+    """ict:2 turned ±60° in 9 views, its landmarks detected: the last view's are found
+    about 40 px off, its tracks are few and the calibration kept 1 of them, its camera
+    turned 178° from its neighbour's. Such a view is left out (said on the console) and
+    every camera written turns from its neighbour as the true ones do."""
+    pytest.importorskip("mediapipe")
+    make_dataset(subjects["ict:2"], tmp_path / "ds", SynthParams(views=9, yaw_deg=60, size=(1024, 1024), noise_px=0))
+    assert main(["landmarks", str(tmp_path / "ds"), "--out", str(tmp_path / "found.json")]) == 0
+    assert main(["calibrate", str(tmp_path / "ds"), "--features", str(tmp_path / "found.json"),
+                 "--out", str(tmp_path / "cal" / "cameras.json")]) == 0
+    truth, found = read_cameras(tmp_path / "ds" / "cameras.json"), read_cameras(tmp_path / "cal" / "cameras.json")
+    views = sorted(found.views)
+    assert len(views) >= 7
+    for a, b in zip(views, views[1:]):
+        true = truth.views[b].R @ truth.views[a].R.T
+        estimated = found.views[b].R @ found.views[a].R.T
+        assert np.degrees(np.arccos(np.clip((np.trace(true.T @ estimated) - 1) / 2, -1, 1))) < 1.0, (a, b)
+    said = capsys.readouterr().err
+    assert all(f"{view}: " in said and "left out" in said for view in set(truth.views) - set(views))
+
+
 def test_landmarks_command_starts_without_open3d(rendered_sample, tmp_path):
     """Finding landmarks needs no mesh: in a fresh interpreter `o3dface landmarks` never
     loads Open3D (about 1 s and 0.18 GB of its run)."""

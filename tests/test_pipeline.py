@@ -214,3 +214,24 @@ def test_a_nose_tip_whose_clicks_disagree_is_found_on_the_face_s_points(run):
     to_good = fit_similarity(np.array([result.s1[k] for k in others]), np.array([good.s1[k] for k in others]))
     eyes = np.linalg.norm(good.s1["left_eye_outer"] - good.s1["right_eye_outer"])
     assert np.linalg.norm(to_good.apply(result.s1["nose_tip"][None])[0] - good.s1["nose_tip"]) < 0.1 * eyes
+
+
+def test_a_view_whose_camera_the_calibration_does_not_determine_is_left_out(run, monkeypatch):
+    """The calibration's verdict (`calib.stage.unfitted_views`, tested on its own) made to
+    name view_08.png once: `reconstruct` says so, leaves it out and calibrates the
+    other eight again."""
+    import o3dface.pipeline as pipeline
+    root = run[0]
+    seen, real = [], pipeline.unfitted_views
+
+    def view_08_once(calibration, tracks):
+        seen.append(list(tracks.views))
+        return {"view_08.png": "3 of its 900 sightings fit the calibration"} if len(seen) == 1 else \
+            real(calibration, tracks)
+    monkeypatch.setattr(pipeline, "unfitted_views", view_08_once)
+    messages = []
+    result = reconstruct(root / "ds" / "images", root / "ds" / "features.json", params=PARAMS,
+                         progress=messages.append)
+    assert "view_08.png" in seen[0] and len(seen) == 2 and "view_08.png" not in seen[1]
+    assert sorted(result.cameras.views) == sorted(v for v in seen[0] if v != "view_08.png")
+    assert any(m.startswith("view_08.png: 3 of its 900 sightings") and "left out" in m for m in messages)

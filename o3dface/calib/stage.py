@@ -6,9 +6,13 @@ Open3D, so that `o3dface calibrate` starts without loading it.
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Callable
+
+import numpy as np
 
 from ..features.points import Tracks
-from ..io import Cameras, View, exif_focal_px
+from ..errors import DegenerateInputError
+from ..io import Cameras, Features, View, exif_focal_px
 from .calibrate import Calibration, CalibrationParams, calibrate
 
 
@@ -40,6 +44,36 @@ def calibrate_tracks(tracks: Tracks, size: tuple[int, int], params: CalibrationP
     the lips and jaw (`Tracks.expression_tracks`) held out unless they turn out rigid:
     the one place `reconstruct` and `o3dface calibrate` both calibrate through."""
     return calibrate(tracks.observations(), size, params=params, suspect=tracks.expression_tracks())
+
+
+MIN_VIEW_INLIERS = 8  # sightings a view's camera needs among the calibration's inliers (as two views' shared tracks)
+
+
+def unfitted_views(calibration: Calibration, tracks: Tracks, minimum: int = MIN_VIEW_INLIERS) -> dict[str, str]:
+    """{view: why} for the views with fewer than `minimum` sightings among the
+    calibration's inliers: their cameras are not determined by the points (ict:2 turned
+    60°, its landmarks found 42 px off: 162 sightings in the last view, 1 kept, and that
+    camera came out turned 178° from its neighbour's, with the RMSE at 0.11 px)."""
+    seen = tracks.observations()
+    total = np.bincount(seen.view, minlength=len(tracks.views))
+    kept = np.bincount(seen.view[calibration.inliers], minlength=len(tracks.views))
+    return {view: f"{kept[i]} of its {total[i]} sightings fit the calibration (fewer than {minimum})"
+            for i, view in enumerate(tracks.views) if kept[i] < minimum}
+
+
+def without_views(photos: dict, clicks: Features, unfitted: dict[str, str],
+                  say: Callable[[str], None]) -> tuple[dict, Features]:
+    """The photographs and clicks without the views whose cameras the calibration did
+    not determine (`unfitted_views`), said on the console; refused where
+    fewer than three views would be left."""
+    for view, why in unfitted.items():
+        say(f"{view}: {why}: its camera is not determined; left out, the other views calibrated again")
+    kept = {name: image for name, image in photos.items() if name not in unfitted}
+    if len(kept) < 3:
+        raise DegenerateInputError(", ".join(unfitted), f"{len(kept)} view(s) left once these are left out; "
+                                                        "self-calibration needs at least 3")
+    points = {label: {v: xy for v, xy in per_view.items() if v in kept} for label, per_view in clicks.points.items()}
+    return kept, replace(clicks, points={label: pv for label, pv in points.items() if len(pv) >= 2})
 
 
 def calibration_warnings(calibration: Calibration, exif_focal: float | None = None) -> list[str]:

@@ -1,0 +1,42 @@
+"""Views whose cameras the calibration does not determine (too few of their sightings
+among its inliers) are left out and the others calibrated again, in `reconstruct` and
+`o3dface calibrate`, instead of a camera being written that the points do not hold."""
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from o3dface.calib.observations import Observations
+from o3dface.calib.stage import MIN_VIEW_INLIERS, unfitted_views, without_views
+from o3dface.errors import DegenerateInputError
+from o3dface.io import Features
+
+
+def _tracks_and_calibration(kept_per_view):
+    """Tracks of three views, 40 sightings each, and a calibration keeping the first
+    `kept_per_view[v]` of view v's sightings."""
+    view = np.repeat(np.arange(3), 40)
+    observations = Observations.from_arrays(view, np.tile(np.arange(40), 3), np.zeros((120, 2)), source="test")
+    tracks = SimpleNamespace(views=["a.png", "b.png", "c.png"], observations=lambda: observations)
+    inliers = np.concatenate([np.arange(40) < k for k in kept_per_view])
+    return tracks, SimpleNamespace(inliers=inliers)
+
+
+def test_a_view_with_fewer_inlying_sightings_than_the_minimum_is_named_with_its_counts():
+    tracks, calibration = _tracks_and_calibration([40, MIN_VIEW_INLIERS - 1, MIN_VIEW_INLIERS])
+    unfitted = unfitted_views(calibration, tracks)
+    assert list(unfitted) == ["b.png"]
+    assert f"{MIN_VIEW_INLIERS - 1} of its 40 sightings" in unfitted["b.png"]
+    assert unfitted_views(*reversed(_tracks_and_calibration([40, 40, 40]))) == {}
+
+
+def test_leaving_views_out_drops_their_clicks_and_labels_seen_once_and_refuses_under_three_views():
+    photos = {name: np.zeros((4, 4, 3), np.uint8) for name in ("a.png", "b.png", "c.png", "d.png")}
+    xy = np.array([1.0, 2.0])
+    clicks = Features((4, 4), {"nose_tip": {name: xy for name in photos}, "chin": {"a.png": xy, "d.png": xy}})
+    said = []
+    kept, kept_clicks = without_views(photos, clicks, {"d.png": "1 of its 50 sightings fit"}, said.append)
+    assert sorted(kept) == ["a.png", "b.png", "c.png"] and sorted(kept_clicks.points) == ["nose_tip"]
+    assert said and said[0].startswith("d.png: 1 of its 50 sightings fit") and "left out" in said[0]
+    with pytest.raises(DegenerateInputError, match="c.png, d.png.*2 view"):
+        without_views(photos, clicks, {"c.png": "", "d.png": ""}, said.append)
