@@ -198,7 +198,8 @@ def run_calibrate(args) -> int:
     from dataclasses import replace
     from .calib.calibrate import CalibrationParams
     from .calib.stage import (calibrate_tracks, calibrated_cameras, calibration_warnings, describe_distortion,
-                              describe_exif, unfitted_views, with_exif_focal, without_views)
+                              describe_exif, describe_unfitted, unfitted_views, with_exif_focal,
+                              without_views)
     from .features.points import FACE_TRACKS, build_tracks
     from .io import (image_files, image_folder, jsonable, load_images, read_features, refuse_overwrite, write_cameras,
                      write_point_cloud)
@@ -218,12 +219,16 @@ def run_calibrate(args) -> int:
         print(describe_exif(settings), file=sys.stderr)
     tracks = build_tracks(photos, clicks, FACE_TRACKS)
     calibration = calibrate_tracks(tracks, tuple(size), settings)
+    left_out = []
     while unfitted := unfitted_views(calibration, tracks):
-        photos, clicks = without_views(photos, clicks, unfitted, lambda line: print(line, file=sys.stderr))
+        photos, clicks = without_views(photos, clicks, unfitted)
+        for line in describe_unfitted(unfitted):
+            print(f"warning: {line}", file=sys.stderr)
+            left_out.append(line)
         tracks = build_tracks(photos, clicks, FACE_TRACKS)
         calibration = calibrate_tracks(tracks, tuple(size), settings)
-    warnings = calibration_warnings(calibration, exif)
-    for warning in warnings:
+    warnings = left_out + calibration_warnings(calibration, exif)
+    for warning in warnings[len(left_out):]:
         print(f"warning: {warning}", file=sys.stderr)
     cameras = calibrated_cameras(calibration, tracks.views, tuple(size))
     std = calibration.report.intrinsic_std_px

@@ -24,7 +24,7 @@ from .calib.calibrate import CalibrationParams
 from .calib.labelled import LabelledParams, triangulate_labelled
 from .calib.observations import Observations
 from .calib.stage import (calibrate_tracks, calibrated_cameras, calibration_warnings, describe_distortion, describe_exif,
-                          unfitted_views, with_exif_focal, without_views)
+                          describe_unfitted, unfitted_views, with_exif_focal, without_views)
 from .errors import DegenerateInputError, InputError
 from .features.points import FACE_TRACKS, TrackParams, build_tracks
 from .filters.deform import DeformParams, deform
@@ -109,19 +109,24 @@ def reconstruct(images, features, generic: str | None = None, *,
         say(f"no labelled point in {', '.join(unseen)}: left out")
         photos = {name: image for name, image in photos.items() if name not in unseen}
     generic_head = load_generic(params.generic)
-    run = _StageRunner(cache_dir, resume, say, _fingerprint(photos, clicks))
-    tracks = run("features", (params.features,), lambda: build_tracks(photos, clicks, params.features),
-                 _describe_tracks)
-    calibration = run("calibration", (params.calibration,),
-                      lambda: calibrate_tracks(tracks, _size(photos), params.calibration),
-                      lambda c: f"K f={c.K[0, 0]:.1f} px (from the {c.report.focal_source}), RMSE {c.rmse:.2f} px, "
-                                f"{c.report.n_points} points" + describe_distortion(c))
-    unfitted = unfitted_views(calibration, tracks)
-    if unfitted:
-        return reconstruct(*without_views(photos, clicks, unfitted, say), params=params, cache_dir=cache_dir,
-                           resume=resume, progress=say)
-    warnings = calibration_warnings(calibration, exif)
-    for warning in warnings:
+    left_out = []
+    while True:  # until the calibration determines every view's camera
+        run = _StageRunner(cache_dir, resume, say, _fingerprint(photos, clicks))
+        tracks = run("features", (params.features,), lambda: build_tracks(photos, clicks, params.features),
+                     _describe_tracks)
+        calibration = run("calibration", (params.calibration,),
+                          lambda: calibrate_tracks(tracks, _size(photos), params.calibration),
+                          lambda c: f"K f={c.K[0, 0]:.1f} px (from the {c.report.focal_source}), RMSE {c.rmse:.2f} "
+                                    f"px, {c.report.n_points} points" + describe_distortion(c))
+        unfitted = unfitted_views(calibration, tracks)
+        if not unfitted:
+            break
+        photos, clicks = without_views(photos, clicks, unfitted)
+        for line in describe_unfitted(unfitted):
+            say(f"warning: {line}")
+            left_out.append(line)
+    warnings = left_out + calibration_warnings(calibration, exif)
+    for warning in warnings[len(left_out):]:
         say(f"warning: {warning}")
     cameras = calibrated_cameras(calibration, tracks.views, _size(photos))
     s1, s2, sightings = _points(calibration, tracks, _size(photos), params)

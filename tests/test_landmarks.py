@@ -286,7 +286,8 @@ def test_without_clicks_at_60_degrees_every_camera_written_turns_as_the_head_did
         estimated = found.views[b].R @ found.views[a].R.T
         assert np.degrees(np.arccos(np.clip((np.trace(true.T @ estimated) - 1) / 2, -1, 1))) < 1.0, (a, b)
     said = capsys.readouterr().err
-    assert all(f"{view}: " in said and "left out" in said for view in set(truth.views) - set(views))
+    assert all(f"{view} left out" in said for view in set(truth.views) - set(views))
+    assert all(f"{view} left out" in " ".join(found.extra["warnings"]) for view in set(truth.views) - set(views))
 
 
 def test_landmarks_command_starts_without_open3d(rendered_sample, tmp_path):

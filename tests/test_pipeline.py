@@ -234,4 +234,5 @@ def test_a_view_whose_camera_the_calibration_does_not_determine_is_left_out(run,
                          progress=messages.append)
     assert "view_08.png" in seen[0] and len(seen) == 2 and "view_08.png" not in seen[1]
     assert sorted(result.cameras.views) == sorted(v for v in seen[0] if v != "view_08.png")
-    assert any(m.startswith("view_08.png: 3 of its 900 sightings") and "left out" in m for m in messages)
+    assert any(m.startswith("warning: view_08.png left out: 3 of its 900 sightings") for m in messages)
+    assert result.report["warnings"][0].startswith("view_08.png left out")

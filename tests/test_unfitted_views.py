@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from o3dface.calib.observations import Observations
-from o3dface.calib.stage import MIN_VIEW_INLIERS, unfitted_views, without_views
+from o3dface.calib.stage import MIN_VIEW_INLIERS, describe_unfitted, unfitted_views, without_views
 from o3dface.errors import DegenerateInputError
 from o3dface.io import Features
 
@@ -34,9 +34,10 @@ def test_leaving_views_out_drops_their_clicks_and_labels_seen_once_and_refuses_u
     photos = {name: np.zeros((4, 4, 3), np.uint8) for name in ("a.png", "b.png", "c.png", "d.png")}
     xy = np.array([1.0, 2.0])
     clicks = Features((4, 4), {"nose_tip": {name: xy for name in photos}, "chin": {"a.png": xy, "d.png": xy}})
-    said = []
-    kept, kept_clicks = without_views(photos, clicks, {"d.png": "1 of its 50 sightings fit"}, said.append)
+    unfitted = {"d.png": "1 of its 50 sightings fit the calibration"}
+    kept, kept_clicks = without_views(photos, clicks, unfitted)
     assert sorted(kept) == ["a.png", "b.png", "c.png"] and sorted(kept_clicks.points) == ["nose_tip"]
-    assert said and said[0].startswith("d.png: 1 of its 50 sightings fit") and "left out" in said[0]
+    assert describe_unfitted(unfitted) == ["d.png left out: 1 of its 50 sightings fit the calibration, its camera "
+                                           "not determined; the other views calibrated again"]
     with pytest.raises(DegenerateInputError, match="c.png, d.png.*2 view"):
-        without_views(photos, clicks, {"c.png": "", "d.png": ""}, said.append)
+        without_views(photos, clicks, {"c.png": "", "d.png": ""})

@@ -6,7 +6,6 @@ Open3D, so that `o3dface calibrate` starts without loading it.
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Callable
 
 import numpy as np
 
@@ -61,19 +60,22 @@ def unfitted_views(calibration: Calibration, tracks: Tracks, minimum: int = MIN_
             for i, view in enumerate(tracks.views) if kept[i] < minimum}
 
 
-def without_views(photos: dict, clicks: Features, unfitted: dict[str, str],
-                  say: Callable[[str], None]) -> tuple[dict, Features]:
+def without_views(photos: dict, clicks: Features, unfitted: dict[str, str]) -> tuple[dict, Features]:
     """The photographs and clicks without the views whose cameras the calibration did
-    not determine (`unfitted_views`), said on the console; refused where
-    fewer than three views would be left."""
-    for view, why in unfitted.items():
-        say(f"{view}: {why}: its camera is not determined; left out, the other views calibrated again")
+    not determine (`unfitted_views`), to calibrate again; refused where fewer than three
+    views would be left."""
     kept = {name: image for name, image in photos.items() if name not in unfitted}
     if len(kept) < 3:
         raise DegenerateInputError(", ".join(unfitted), f"{len(kept)} view(s) left once these are left out; "
                                                         "self-calibration needs at least 3")
     points = {label: {v: xy for v, xy in per_view.items() if v in kept} for label, per_view in clicks.points.items()}
     return kept, replace(clicks, points={label: pv for label, pv in points.items() if len(pv) >= 2})
+
+
+def describe_unfitted(unfitted: dict[str, str]) -> list[str]:
+    """One line a view left out by `unfitted_views`."""
+    return [f"{view} left out: {why}, its camera not determined; the other views calibrated again"
+            for view, why in unfitted.items()]
 
 
 def calibration_warnings(calibration: Calibration, exif_focal: float | None = None) -> list[str]:
