@@ -218,7 +218,7 @@ def run_calibrate(args) -> int:
     if exif is not None:
         print(describe_exif(settings), file=sys.stderr)
     tracks = build_tracks(photos, clicks, FACE_TRACKS)
-    calibration = calibrate_tracks(tracks, tuple(size), settings)
+    calibration = calibrate_tracks(tracks, tuple(size), settings, clicks.detected())
     left_out = []
     while unfitted := unfitted_views(calibration, tracks):
         photos, clicks = without_views(photos, clicks, unfitted)
@@ -226,7 +226,7 @@ def run_calibrate(args) -> int:
             print(f"warning: {line}", file=sys.stderr)
             left_out.append(line)
         tracks = build_tracks(photos, clicks, FACE_TRACKS)
-        calibration = calibrate_tracks(tracks, tuple(size), settings)
+        calibration = calibrate_tracks(tracks, tuple(size), settings, clicks.detected())
     warnings = left_out + calibration_warnings(calibration, exif)
     for warning in warnings[len(left_out):]:
         print(f"warning: {warning}", file=sys.stderr)

@@ -43,6 +43,12 @@ class Features:
     def views(self) -> list[str]:
         return sorted({v for per_view in self.points.values() for v in per_view})
 
+    def detected(self) -> list[str]:
+        """The labels a detector found rather than a user clicked (from `source`)."""
+        if not self.source or "detector" not in self.source:
+            return []
+        return [label for label in self.source.get("labels", self.points) if label in self.points]
+
 
 @dataclass(frozen=True)
 class View:

@@ -32,7 +32,7 @@ from .filters.mouth import add_mouth_interior, load_mouth_interior
 from .filters.quality import make_mesh
 from .head import load_generic
 from .io import Cameras, Features, image_files, load_images, read_features
-from .labels import BAND_BOUNDARIES, LABELS
+from .labels import BAND_BOUNDARIES
 from .landmarks.sanity import check_s1
 from .landmarks.surface import nose_tip_on_points, nose_tip_start
 from .texture import TextureParams, cylindrical_texture
@@ -115,7 +115,7 @@ def reconstruct(images, features, generic: str | None = None, *,
         tracks = run("features", (params.features,), lambda: build_tracks(photos, clicks, params.features),
                      _describe_tracks)
         calibration = run("calibration", (params.calibration,),
-                          lambda: calibrate_tracks(tracks, _size(photos), params.calibration),
+                          lambda: calibrate_tracks(tracks, _size(photos), params.calibration, clicks.detected()),
                           lambda c: f"K f={c.K[0, 0]:.1f} px (from the {c.report.focal_source}), RMSE {c.rmse:.2f} "
                                     f"px, {c.report.n_points} points" + describe_distortion(c))
         unfitted = unfitted_views(calibration, tracks)
@@ -219,8 +219,7 @@ def _nose_tip_on_surface(s1, s2, cameras: Cameras, clicks: Features) -> tuple[di
             return s1, {}, []
         return found, {}, ["the nose tip's sightings lay too far apart to reconstruct it; it was placed on the "
                            "face's points instead (the most forward ones between the eyes and the mouth)"]
-    source = clicks.source or {}
-    if "detector" not in source or "nose_tip" not in source.get("labels", LABELS):
+    if "nose_tip" not in clicks.detected():
         return s1, {}, []
     placed, moved = nose_tip_on_points(s1, s2, centres)
     return placed, ({} if moved is None else {"nose_tip": moved}), []

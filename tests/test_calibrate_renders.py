@@ -112,3 +112,36 @@ def test_calibrate_command_starts_without_open3d_and_writes_the_points(render, t
     expected = calibration.points[np.isfinite(calibration.points).all(axis=1)]
     assert written.shape == expected.shape
     np.testing.assert_allclose(written, expected, atol=1e-3)  # the tracking's threads sum in any order
+
+
+def test_detected_labels_calibrate_nothing_and_bad_ones_do_no_harm(render):
+    """Three labels moved 80-120 px in four views, as the face detector misplaces a face it
+    fits badly: held out as detected, the calibration is the one of the other tracks (the
+    same cameras, their sightings the only inliers) and the focal length stays within 1 %."""
+    from dataclasses import replace
+    from o3dface.calib.stage import calibrate_tracks
+    truth, tracks, _, _ = render
+    rng = np.random.default_rng(4)
+    moved = tracks.xy.copy()
+    label_index = {label: i for i, label in enumerate(tracks.labels) if label is not None}
+    for label in ("nose_tip", "mouth_left", "chin"):
+        for view in range(4):
+            hit = (tracks.track == label_index[label]) & (tracks.view == view)
+            moved[hit] += rng.uniform(80, 120) * np.array([np.cos(a := rng.uniform(0, 2 * np.pi)), np.sin(a)])
+    bad = replace(tracks, xy=moved)
+    params = ReconstructParams().calibration
+    held = calibrate_tracks(bad, tuple(truth.size), params, detected=[label for label in tracks.labels if label])
+    observations = bad.observations()
+    s1 = observations.track < len(label_index)
+    alone = calibrate(observations.select(~s1), tuple(truth.size), params=params, suspect=bad.expression_tracks())
+    assert not held.inliers[s1].any() and np.array_equal(held.inliers[~s1], alone.inliers)
+    np.testing.assert_allclose(held.K, alone.K)
+    assert abs(held.K[0, 0] / truth.K[0, 0] - 1) < 0.01
+
+
+def test_the_labels_a_detector_found_are_told_from_clicked_ones():
+    from o3dface.io import Features
+    points = {"nose_tip": {"a.png": np.zeros(2)}, "chin": {"a.png": np.zeros(2)}}
+    assert Features((4, 4), points).detected() == []
+    assert Features((4, 4), points, {"detector": "d", "version": "1"}).detected() == ["nose_tip", "chin"]
+    assert Features((4, 4), points, {"detector": "d", "version": "1", "labels": ["chin"]}).detected() == ["chin"]

@@ -290,9 +290,15 @@ class _NormalEquations:
 
     def solve(self, damping: float) -> tuple[np.ndarray, np.ndarray]:
         """Levenberg-Marquardt step (camera (c,), points (m, 3)) for the damping λ:
-        (JᵀJ + λ diag JᵀJ) δ = -Jᵀr by the Schur complement of the point blocks."""
+        (JᵀJ + λ diag JᵀJ) δ = -Jᵀr by the Schur complement of the point blocks. A point
+        block near singular at a small damping (a point the sightings barely place) can
+        overflow into a step of NaN: its cost is NaN, the step is refused and the damping
+        raised, so the overflow is not reported."""
         U = self.U + damping * np.diag(np.diag(self.U))
-        V_inv = _block_inverse(self.V + damping * self.V * np.eye(3))
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+            return self._step(U, _block_inverse(self.V + damping * self.V * np.eye(3)))
+
+    def _step(self, U: np.ndarray, V_inv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         S, VB = self._schur(U, V_inv)
         WVi_gp = np.zeros(self.free.n_total)
         np.add.at(WVi_gp, self.columns, self.sightings.sum_by_view(np.einsum("kiq,ki->kq", VB, self.gp[self.obs.track])))

@@ -38,11 +38,29 @@ def describe_distortion(c: Calibration) -> str:
     return f", radial distortion k1 {k1:+.4f} (±{s1:.4f})" + (f", k2 {k2:+.4f} (±{s2:.4f})" if k2 or s2 else "")
 
 
-def calibrate_tracks(tracks: Tracks, size: tuple[int, int], params: CalibrationParams) -> Calibration:
+def calibrate_tracks(tracks: Tracks, size: tuple[int, int], params: CalibrationParams,
+                     detected: list[str] = ()) -> Calibration:
     """The calibration of `tracks` (`features.build_tracks`) in images of `size` (w, h),
     the lips and jaw (`Tracks.expression_tracks`) held out unless they turn out rigid:
-    the one place `reconstruct` and `o3dface calibrate` both calibrate through."""
-    return calibrate(tracks.observations(), size, params=params, suspect=tracks.expression_tracks())
+    the one place `reconstruct` and `o3dface calibrate` both calibrate through. The
+    tracks of `detected` labels calibrate nothing (their points are triangulated from the
+    cameras afterwards, as every label's is): the face detector's points lie 5-25 px from
+    view to view where S2's lie within a pixel, and on a face it fits badly in some views
+    (ict:105 at 30-40° of turn, unlit: nose, mouth and chin 90-160 px off) its nine tracks
+    among 5,700 left no real camera to self-calibrate (0.15 % focal error without them)."""
+    observations = tracks.observations()
+    held = np.isin(observations.track, [i for i, label in enumerate(_labels_first(tracks)) if label in detected])
+    if not held.any():
+        return calibrate(observations, size, params=params, suspect=tracks.expression_tracks())
+    calibration = calibrate(observations.select(~held), size, params=params, suspect=tracks.expression_tracks())
+    inliers = np.zeros(len(held), bool)
+    inliers[~held] = calibration.inliers
+    return replace(calibration, inliers=inliers)
+
+
+def _labels_first(tracks: Tracks) -> list:
+    """The tracks' labels (None for S2) in the order of `Tracks.observations`: S1 first."""
+    return sorted(tracks.labels, key=lambda label: label is None)
 
 
 MIN_VIEW_INLIERS = 8  # sightings a view's camera needs among the calibration's inliers (as two views' shared tracks)
