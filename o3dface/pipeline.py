@@ -33,7 +33,7 @@ from .filters.quality import make_mesh
 from .head import load_generic
 from .io import Cameras, Features, image_files, load_images, read_features
 from .labels import BAND_BOUNDARIES
-from .landmarks.sanity import check_s1
+from .landmarks.sanity import check_s1, check_s1_in_3d
 from .landmarks.surface import nose_tip_on_points, nose_tip_start
 from .texture import TextureParams, cylindrical_texture
 from .transforms import Similarity
@@ -131,6 +131,8 @@ def reconstruct(images, features, generic: str | None = None, *,
     cameras = calibrated_cameras(calibration, tracks.views, _size(photos))
     s1, s2, sightings = _points(calibration, tracks, _size(photos), params)
     s1, placed, tip_warnings = _nose_tip_on_surface(s1, s2, cameras, clicks)
+    check_s1_in_3d(s1, "the landmarks found in the photographs" if clicks.detected() else
+                   (features if not isinstance(features, Features) else "features"), bool(clicks.detected()))
     for warning in tip_warnings:
         say(f"warning: {warning}")
     warnings = warnings + tip_warnings

@@ -130,6 +130,17 @@ def test_reconstruct_refuses_swapped_eye_corners_before_calibration(subjects):
         reconstruct(images, features, progress=lambda m: None)
 
 
+def test_a_3d_nose_tip_outside_the_eyes_to_mouth_span_a_face_keeps_is_refused_naming_the_labels(subjects):
+    from o3dface.landmarks import check_s1_in_3d
+    face = {label: np.asarray(xyz, float) for label, xyz in subjects["sample"].landmarks.points.items()}
+    check_s1_in_3d(face)
+    eyes = (face["right_eye_outer"] + face["left_eye_outer"]) / 2
+    raised = {**face, **{k: eyes + 0.55 * (face[k] - eyes) for k in ("mouth_right", "mouth_left")}}  # mouth on the nostrils
+    with pytest.raises(InputError, match=r"nose tip lies 1\.\d+ of the way.*mouth_right, mouth_left.*click"):
+        check_s1_in_3d(raised, "found", detected=True)
+    check_s1_in_3d({k: v for k, v in raised.items() if k != "nose_tip"})  # nothing to judge without the tip
+
+
 # ---------------------------------------------------------------- the nose tip on the S2 points
 def _face_with_a_nose(rng):
     """S1 of a face looking at +z, its mouth corners in front of its eyes as on a head
@@ -288,6 +299,21 @@ def test_without_clicks_at_60_degrees_every_camera_written_turns_as_the_head_did
     said = capsys.readouterr().err
     assert all(f"{view} left out" in said for view in set(truth.views) - set(views))
     assert all(f"{view} left out" in " ".join(found.extra["warnings"]) for view in set(truth.views) - set(views))
+
+
+def test_reconstruct_refuses_landmarks_the_detector_shifted_onto_other_features(subjects, tmp_path, capsys):
+    """ict:1's renders: the detector puts its eyes on the brows and its mouth on the nostrils in
+    every view, which every check in the images passes; reconstructed, that head was garbage
+    with exit code 0 (face RMS 0.03-0.04). In 3D the nose tip lies past the "mouth": refused."""
+    pytest.importorskip("mediapipe")
+    make_dataset(subjects["ict:1"], tmp_path / "ds", SynthParams(views=9, yaw_deg=40, size=(1024, 1024), noise_px=0))
+    (tmp_path / "photos").mkdir()
+    for image in (tmp_path / "ds" / "images").iterdir():
+        (tmp_path / "photos" / image.name).symlink_to(image)
+    assert main(["reconstruct", str(tmp_path / "photos"), "--out", str(tmp_path / "out")]) == 2
+    said = capsys.readouterr().err
+    assert "the nose tip lies" in said and "click the nine labels" in said
+    assert not (tmp_path / "out" / "head.obj").exists()
 
 
 def test_landmarks_command_starts_without_open3d(rendered_sample, tmp_path):

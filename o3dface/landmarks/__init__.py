@@ -4,7 +4,7 @@ views (`refine`), the sanity check every S1 set, clicked or detected, passes bef
 calibration (`sanity`), and the choice between clicks, detections or both (`supply`)."""
 from .detect import DETECTOR, Detection, detect_faces
 from .refine import LandmarkParams, LandmarkReport, complete_features, find_landmarks
-from .sanity import SanityParams, check_s1
+from .sanity import SanityParams, check_s1, check_s1_in_3d
 
 __all__ = ["DETECTOR", "Detection", "detect_faces", "LandmarkParams", "LandmarkReport", "complete_features",
-           "find_landmarks", "SanityParams", "check_s1"]
+           "find_landmarks", "SanityParams", "check_s1", "check_s1_in_3d"]

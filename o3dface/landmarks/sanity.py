@@ -2,7 +2,10 @@
 view, the subject's right side on the right of its left side, top-to-bottom order, and
 plausible proportions. A set with labels swapped (left and right outer eye corners
 exchanged in every view, say) otherwise calibrates and deforms into a garbage head with
-exit code 0; refusing it names the view and the labels.
+exit code 0; refusing it names the view and the labels. Once S1 is in 3D, the nose tip
+must lie between the eyes and the mouth as on a face (`check_s1_in_3d`): a detector that
+fits the whole face shifted (ict:1's renders: eyes on the brows, mouth on the nostrils, the
+same in every view) keeps every order and proportion in the images.
 
 Frame of a view: "down" runs from the mean of its eye points (and nose bridge) to the
 mean of its mouth points (and chin); "across" is down turned by -90° in the image (x
@@ -113,3 +116,29 @@ def _frames(xy: np.ndarray):
     height = np.linalg.norm(vector, axis=1)
     down = vector / np.where(height > 0, height, np.nan)[:, None]
     return down, np.stack([down[:, 1], -down[:, 0]], axis=1), height
+
+
+#: Where a face's nose tip lies from the outer eye corners' midpoint towards the mouth
+#: corners', over that distance: 0.51-0.64 on 28 reconstructions of the sample and ict:2,
+#: 3 and 101, clicked and detected, plain and photo-like (the true landmarks: 0.53-0.61);
+#: ict:105's detections, 90-160 px off in 4 of 9 views, 0.78; ict:1's shifted ones 1.08.
+NOSE_ALONG_FACE = (0.35, 0.85)
+
+
+def check_s1_in_3d(s1: dict[str, np.ndarray], source="features", detected: bool = False) -> None:
+    """Raise InputError naming `source` and the labels when the 3D nose tip does not lie
+    between the eyes and the mouth as on a face (NOSE_ALONG_FACE); S1 sets lacking those
+    labels pass."""
+    face = ("right_eye_outer", "left_eye_outer", "nose_tip", "mouth_right", "mouth_left")
+    if any(label not in s1 for label in face):
+        return
+    eyes = (s1["right_eye_outer"] + s1["left_eye_outer"]) / 2
+    down = (s1["mouth_right"] + s1["mouth_left"]) / 2 - eyes
+    along = float((s1["nose_tip"] - eyes) @ down / (down @ down))
+    low, high = NOSE_ALONG_FACE
+    if not low <= along <= high:
+        fix = ("the detector placed the eyes or the mouth on other features: click the nine labels "
+               "(features.json)" if detected else "check the clicks of these labels")
+        raise InputError(source, f"the nose tip lies {along:.2f} of the way from the outer eye corners to the "
+                                 f"mouth corners in 3D (a face: {low:g}-{high:g}): {', '.join(face)} do not fit "
+                                 f"a face; {fix}")
