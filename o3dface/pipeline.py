@@ -131,12 +131,12 @@ def reconstruct(images, features, generic: str | None = None, *,
     cameras = calibrated_cameras(calibration, tracks.views, _size(photos))
     s1, s2, sightings = _points(calibration, tracks, _size(photos), params)
     s1, placed, tip_warnings = _nose_tip_on_surface(s1, s2, cameras, clicks)
-    if "nose_tip" not in clicks.detected() or placed or tip_warnings:  # a detected tip only once on the S2 points
-        check_s1_in_3d(s1, "the landmarks found in the photographs" if clicks.detected() else
-                       (features if not isinstance(features, Features) else "features"), bool(clicks.detected()))
     for warning in tip_warnings:
         say(f"warning: {warning}")
     warnings = warnings + tip_warnings
+    if "nose_tip" not in clicks.detected() or placed or tip_warnings:  # a detected tip only once on the S2 points
+        check_s1_in_3d(s1, "the landmarks found in the photographs" if clicks.detected() else
+                       (features if not isinstance(features, Features) else "features"), bool(clicks.detected()))
     deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px, params.min_s2_angle_deg,
                                    params.labelled, params.mouth_interior),
                    lambda: _deform(generic_head, s1, s2, params.deform, params.mouth_interior), _describe_deformation)

@@ -6,6 +6,7 @@ Open3D, so that `o3dface calibrate` starts without loading it.
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Collection
 
 import numpy as np
 
@@ -39,7 +40,7 @@ def describe_distortion(c: Calibration) -> str:
 
 
 def calibrate_tracks(tracks: Tracks, size: tuple[int, int], params: CalibrationParams,
-                     detected: list[str] = ()) -> Calibration:
+                     detected: Collection[str] = ()) -> Calibration:
     """The calibration of `tracks` (`features.build_tracks`) in images of `size` (w, h),
     the lips and jaw (`Tracks.expression_tracks`) held out unless they turn out rigid:
     the one place `reconstruct` and `o3dface calibrate` both calibrate through. The
