@@ -197,9 +197,8 @@ def add_calibrate(commands) -> None:
 def run_calibrate(args) -> int:
     from dataclasses import replace
     from .calib.calibrate import CalibrationParams
-    from .calib.stage import (calibrate_tracks, calibrated_cameras, calibration_warnings, describe_distortion,
-                              describe_exif, describe_unfitted, unfitted_views, with_exif_focal,
-                              without_views)
+    from .calib.stage import (calibrate_every_view, calibrate_tracks, calibrated_cameras, calibration_warnings,
+                              describe_distortion, describe_exif, with_exif_focal)
     from .features.points import FACE_TRACKS, build_tracks
     from .io import (image_files, image_folder, jsonable, load_images, read_features, refuse_overwrite, write_cameras,
                      write_point_cloud)
@@ -217,19 +216,16 @@ def run_calibrate(args) -> int:
     exif = None if settings.focal_given else settings.fallback_focal_px
     if exif is not None:
         print(describe_exif(settings), file=sys.stderr)
-    tracks = build_tracks(photos, clicks, FACE_TRACKS)
-    calibration = calibrate_tracks(tracks, tuple(size), settings, clicks.detected())
-    left_out = []
-    while unfitted := unfitted_views(calibration, tracks):
-        photos, clicks = without_views(photos, clicks, unfitted)
-        for line in describe_unfitted(unfitted):
-            print(f"warning: {line}", file=sys.stderr)
-            left_out.append(line)
+
+    def features_and_calibration(photos, clicks):
         tracks = build_tracks(photos, clicks, FACE_TRACKS)
-        calibration = calibrate_tracks(tracks, tuple(size), settings, clicks.detected())
-    warnings = left_out + calibration_warnings(calibration, exif)
-    for warning in warnings[len(left_out):]:
+        return tracks, calibrate_tracks(tracks, tuple(size), settings, clicks.detected())
+    photos, clicks, tracks, calibration, left_out = calibrate_every_view(
+        photos, clicks, features_and_calibration, lambda line: print(line, file=sys.stderr))
+    warnings = calibration_warnings(calibration, exif)
+    for warning in warnings:
         print(f"warning: {warning}", file=sys.stderr)
+    warnings = left_out + warnings
     cameras = calibrated_cameras(calibration, tracks.views, tuple(size))
     std = calibration.report.intrinsic_std_px
     cameras = replace(cameras, extra={**cameras.extra, "intrinsic_std_px": jsonable(dict(zip(("f", "cx", "cy"), std))),

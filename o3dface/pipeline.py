@@ -23,8 +23,8 @@ import open3d as o3d
 from .calib.calibrate import CalibrationParams
 from .calib.labelled import LabelledParams, triangulate_labelled
 from .calib.observations import Observations
-from .calib.stage import (calibrate_tracks, calibrated_cameras, calibration_warnings, describe_distortion, describe_exif,
-                          describe_unfitted, unfitted_views, with_exif_focal, without_views)
+from .calib.stage import (calibrate_every_view, calibrate_tracks, calibrated_cameras, calibration_warnings,
+                          describe_distortion, describe_exif, with_exif_focal)
 from .errors import DegenerateInputError, InputError
 from .features.points import FACE_TRACKS, TrackParams, build_tracks
 from .filters.deform import DeformParams, deform
@@ -103,31 +103,30 @@ def reconstruct(images, features, generic: str | None = None, *,
     clicks = features if isinstance(features, Features) else read_features(
         features, image_size=_size(photos), views=list(photos))
     _check_labels(clicks, features)
-    check_s1(clicks, features if not isinstance(features, Features) else "features")
+    source = features if not isinstance(features, Features) else (
+        "the landmarks found in the photographs" if clicks.detected() else "features")
+    check_s1(clicks, source)
     unseen = sorted(set(photos) - set(clicks.views()))
     if unseen:  # no face found there: nothing could place its camera
         say(f"no labelled point in {', '.join(unseen)}: left out")
         photos = {name: image for name, image in photos.items() if name not in unseen}
     generic_head = load_generic(params.generic)
-    left_out = []
-    while True:  # until the calibration determines every view's camera
+    run = None
+
+    def features_and_calibration(photos, clicks):
+        nonlocal run  # the stages that follow run on from the last of these
         run = _StageRunner(cache_dir, resume, say, _fingerprint(photos, clicks))
         tracks = run("features", (params.features,), lambda: build_tracks(photos, clicks, params.features),
                      _describe_tracks)
-        calibration = run("calibration", (params.calibration,),
-                          lambda: calibrate_tracks(tracks, _size(photos), params.calibration, clicks.detected()),
-                          lambda c: f"K f={c.K[0, 0]:.1f} px (from the {c.report.focal_source}), RMSE {c.rmse:.2f} "
-                                    f"px, {c.report.n_points} points" + describe_distortion(c))
-        unfitted = unfitted_views(calibration, tracks)
-        if not unfitted:
-            break
-        photos, clicks = without_views(photos, clicks, unfitted)
-        for line in describe_unfitted(unfitted):
-            say(f"warning: {line}")
-            left_out.append(line)
-    warnings = left_out + calibration_warnings(calibration, exif)
-    for warning in warnings[len(left_out):]:
+        return tracks, run("calibration", (params.calibration,),
+                           lambda: calibrate_tracks(tracks, _size(photos), params.calibration, clicks.detected()),
+                           lambda c: f"K f={c.K[0, 0]:.1f} px (from the {c.report.focal_source}), RMSE "
+                                     f"{c.rmse:.2f} px, {c.report.n_points} points" + describe_distortion(c))
+    photos, clicks, tracks, calibration, left_out = calibrate_every_view(photos, clicks, features_and_calibration, say)
+    warnings = calibration_warnings(calibration, exif)
+    for warning in warnings:
         say(f"warning: {warning}")
+    warnings = left_out + warnings
     cameras = calibrated_cameras(calibration, tracks.views, _size(photos))
     s1, s2, sightings = _points(calibration, tracks, _size(photos), params)
     s1, placed, tip_warnings = _nose_tip_on_surface(s1, s2, cameras, clicks)
@@ -135,8 +134,7 @@ def reconstruct(images, features, generic: str | None = None, *,
         say(f"warning: {warning}")
     warnings = warnings + tip_warnings
     if "nose_tip" not in clicks.detected() or placed or tip_warnings:  # a detected tip only once on the S2 points
-        check_s1_in_3d(s1, "the landmarks found in the photographs" if clicks.detected() else
-                       (features if not isinstance(features, Features) else "features"), bool(clicks.detected()))
+        check_s1_in_3d(s1, source, bool(clicks.detected()))
     deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px, params.min_s2_angle_deg,
                                    params.labelled, params.mouth_interior),
                    lambda: _deform(generic_head, s1, s2, params.deform, params.mouth_interior), _describe_deformation)

@@ -220,15 +220,15 @@ def test_a_view_whose_camera_the_calibration_does_not_determine_is_left_out(run,
     """The calibration's verdict (`calib.stage.unfitted_views`, tested on its own) made to
     name view_08.png once: `reconstruct` says so, leaves it out and calibrates the
     other eight again."""
-    import o3dface.pipeline as pipeline
+    import o3dface.calib.stage as stage
     root = run[0]
-    seen, real = [], pipeline.unfitted_views
+    seen, real = [], stage.unfitted_views
 
     def view_08_once(calibration, tracks):
         seen.append(list(tracks.views))
         return {"view_08.png": "3 of its 900 sightings fit the calibration"} if len(seen) == 1 else \
             real(calibration, tracks)
-    monkeypatch.setattr(pipeline, "unfitted_views", view_08_once)
+    monkeypatch.setattr(stage, "unfitted_views", view_08_once)
     messages = []
     result = reconstruct(root / "ds" / "images", root / "ds" / "features.json", params=PARAMS,
                          progress=messages.append)

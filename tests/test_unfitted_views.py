@@ -17,7 +17,7 @@ def _tracks_and_calibration(kept_per_view):
     `kept_per_view[v]` of view v's sightings."""
     view = np.repeat(np.arange(3), 40)
     observations = Observations.from_arrays(view, np.tile(np.arange(40), 3), np.zeros((120, 2)), source="test")
-    tracks = SimpleNamespace(views=["a.png", "b.png", "c.png"], observations=lambda: observations)
+    tracks = SimpleNamespace(views=["a.png", "b.png", "c.png"], view=view, observations=lambda: observations)
     inliers = np.concatenate([np.arange(40) < k for k in kept_per_view])
     return tracks, SimpleNamespace(inliers=inliers)
 

@@ -6,7 +6,7 @@ Open3D, so that `o3dface calibrate` starts without loading it.
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Collection
+from typing import Callable, Collection
 
 import numpy as np
 
@@ -50,18 +50,11 @@ def calibrate_tracks(tracks: Tracks, size: tuple[int, int], params: CalibrationP
     (ict:105 at 30-40° of turn, unlit: nose, mouth and chin 90-160 px off) its nine tracks
     among 5,700 left no real camera to self-calibrate (0.15 % focal error without them)."""
     observations = tracks.observations()
-    held = np.isin(observations.track, [i for i, label in enumerate(_labels_first(tracks)) if label in detected])
-    if not held.any():
-        return calibrate(observations, size, params=params, suspect=tracks.expression_tracks())
+    held = tracks.label_tracks(detected)[observations.track]
     calibration = calibrate(observations.select(~held), size, params=params, suspect=tracks.expression_tracks())
     inliers = np.zeros(len(held), bool)
     inliers[~held] = calibration.inliers
     return replace(calibration, inliers=inliers)
-
-
-def _labels_first(tracks: Tracks) -> list:
-    """The tracks' labels (None for S2) in the order of `Tracks.observations`: S1 first."""
-    return sorted(tracks.labels, key=lambda label: label is None)
 
 
 MIN_VIEW_INLIERS = 8  # sightings a view's camera needs among the calibration's inliers (as two views' shared tracks)
@@ -72,9 +65,8 @@ def unfitted_views(calibration: Calibration, tracks: Tracks, minimum: int = MIN_
     calibration's inliers: their cameras are not determined by the points (ict:2 turned
     60°, its landmarks found 42 px off: 162 sightings in the last view, 1 kept, and that
     camera came out turned 178° from its neighbour's, with the RMSE at 0.11 px)."""
-    seen = tracks.observations()
-    total = np.bincount(seen.view, minlength=len(tracks.views))
-    kept = np.bincount(seen.view[calibration.inliers], minlength=len(tracks.views))
+    total = np.bincount(tracks.view, minlength=len(tracks.views))  # the sightings as `observations()` holds them
+    kept = np.bincount(tracks.view[calibration.inliers], minlength=len(tracks.views))
     return {view: f"{kept[i]} of its {total[i]} sightings fit the calibration (fewer than {minimum})"
             for i, view in enumerate(tracks.views) if kept[i] < minimum}
 
@@ -95,6 +87,23 @@ def describe_unfitted(unfitted: dict[str, str]) -> list[str]:
     """One line a view left out by `unfitted_views`."""
     return [f"{view} left out: {why}, its camera not determined; the other views calibrated again"
             for view, why in unfitted.items()]
+
+
+def calibrate_every_view(photos: dict, clicks: Features, features_and_calibration: Callable,
+                         say: Callable[[str], None]) -> tuple[dict, Features, Tracks, Calibration, list[str]]:
+    """`features_and_calibration(photos, clicks) -> (tracks, calibration)`, again without the
+    views whose cameras it did not determine (`unfitted_views`, each said as a warning)
+    until it determines every one: (photos, clicks, tracks, calibration, the warnings)."""
+    left_out = []
+    while True:
+        tracks, calibration = features_and_calibration(photos, clicks)
+        unfitted = unfitted_views(calibration, tracks)
+        if not unfitted:
+            return photos, clicks, tracks, calibration, left_out
+        photos, clicks = without_views(photos, clicks, unfitted)
+        for line in describe_unfitted(unfitted):
+            say(f"warning: {line}")
+            left_out.append(line)
 
 
 def calibration_warnings(calibration: Calibration, exif_focal: float | None = None) -> list[str]:

@@ -159,7 +159,7 @@ class Tracks:
     def observations(self):
         """The calibration's input (`o3dface.calib.observations.Observations`), S1 tracks first."""
         from ..calib.observations import Observations
-        order = np.argsort([label is None for label in self.labels], kind="stable")
+        order = self._order()
         new_index = np.empty(len(order), np.int64)
         new_index[order] = np.arange(len(order))
         return Observations.from_arrays(self.view, new_index[self.track], self.xy, source="tracks")
@@ -169,7 +169,6 @@ class Tracks:
         from the eyes' inner corners to the mouth corners (their sightings' mean position
         along that axis, in each view's own S1 clicks): the lips and jaw, which a talking
         face moves apart from the skull. False where a view lacks those labels."""
-        order = np.argsort([label is None for label in self.labels], kind="stable")
         n_views = len(self.views)
 
         def centre(labels):
@@ -189,7 +188,15 @@ class Tracks:
         unlabelled = np.array([label is None for label in self.labels])
         with np.errstate(invalid="ignore", divide="ignore"):
             below = unlabelled & (count > 0) & (total / count > 0.5)
-        return below[order]
+        return below[self._order()]
+
+    def label_tracks(self, labels) -> np.ndarray:
+        """(n_tracks,) bool in `observations()` order: the S1 tracks of `labels`."""
+        return np.array([label in labels for label in self.labels], bool)[self._order()]
+
+    def _order(self) -> np.ndarray:
+        """The tracks in `observations()` order: S1 first, each part as built."""
+        return np.argsort([label is None for label in self.labels], kind="stable")
 
 
 # ---------------------------------------------------------------- public API

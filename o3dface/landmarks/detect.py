@@ -83,9 +83,8 @@ def _detect(images: dict, confidence: float) -> dict[str, Detection]:
 def _where_the_head_is(detection: Detection, others) -> bool:
     """Whether `detection`'s centre lies within the box that holds every face of `others`
     (the head turns in place: its position in the frame moves little)."""
-    points = np.vstack([other.xy for other in others])
-    return bool(np.all((detection.xy.mean(axis=0) >= points.min(axis=0))
-                       & (detection.xy.mean(axis=0) <= points.max(axis=0))))
+    points, centre = np.vstack([other.xy for other in others]), detection.xy.mean(axis=0)
+    return bool(np.all((centre >= points.min(axis=0)) & (centre <= points.max(axis=0))))
 
 
 @contextlib.contextmanager

@@ -22,6 +22,7 @@ import numpy as np
 from ..errors import InputError
 from ..io import Features
 from ..labels import LABELS, MIRROR_PAIRS
+from .surface import eyes_and_mouth
 
 _UPPER = ("right_eye_outer", "right_eye_inner", "left_eye_inner", "left_eye_outer", "nose_bridge")
 _LOWER = ("mouth_right", "mouth_left", "chin")
@@ -132,9 +133,8 @@ def check_s1_in_3d(s1: dict[str, np.ndarray], source="features", detected: bool 
     face = ("right_eye_outer", "left_eye_outer", "nose_tip", "mouth_right", "mouth_left")
     if any(label not in s1 for label in face):
         return
-    eyes = (s1["right_eye_outer"] + s1["left_eye_outer"]) / 2
-    down = (s1["mouth_right"] + s1["mouth_left"]) / 2 - eyes
-    along = float((s1["nose_tip"] - eyes) @ down / (down @ down))
+    eyes, mouth = eyes_and_mouth(s1)
+    along = float((s1["nose_tip"] - eyes) @ (mouth - eyes) / ((mouth - eyes) @ (mouth - eyes)))
     low, high = NOSE_ALONG_FACE
     if not low <= along <= high:
         fix = ("the detector placed the eyes or the mouth on other features: click the nine labels "

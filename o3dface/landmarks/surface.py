@@ -42,8 +42,8 @@ class NoseTipParams:
 def forward_direction(s1: dict[str, np.ndarray], camera_centres: np.ndarray, tilt_deg: float) -> np.ndarray:
     """(3,) unit forward direction of the face, towards the cameras: the normal of the
     eyes' and mouth's plane (eye axis x mouth-to-eyes) turned down by `tilt_deg`."""
-    eyes = (s1["right_eye_outer"] + s1["left_eye_outer"]) / 2
-    up = eyes - (s1["mouth_right"] + s1["mouth_left"]) / 2
+    eyes, mouth = eyes_and_mouth(s1)
+    up = eyes - mouth
     normal = np.cross(s1["left_eye_outer"] - s1["right_eye_outer"], up)
     normal /= np.linalg.norm(normal)
     normal = normal if normal @ (camera_centres.mean(axis=0) - eyes) > 0 else -normal
@@ -75,5 +75,11 @@ def nose_tip_start(s1: dict[str, np.ndarray]) -> np.ndarray | None:
     the way from the outer eye corners' midpoint to the mouth corners'; None without them."""
     if any(label not in s1 for label in _FACE[:4]):
         return None
-    eyes = (s1["right_eye_outer"] + s1["left_eye_outer"]) / 2
-    return eyes + TIP_DOWN_THE_FACE * ((s1["mouth_right"] + s1["mouth_left"]) / 2 - eyes)
+    eyes, mouth = eyes_and_mouth(s1)
+    return eyes + TIP_DOWN_THE_FACE * (mouth - eyes)
+
+
+def eyes_and_mouth(s1: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(3,) midpoints of the outer eye corners and of the mouth corners: the face's axis
+    from the eyes down to the mouth."""
+    return ((s1["right_eye_outer"] + s1["left_eye_outer"]) / 2, (s1["mouth_right"] + s1["mouth_left"]) / 2)
