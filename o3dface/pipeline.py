@@ -117,7 +117,7 @@ def reconstruct(images, features, generic: str | None = None, *,
         nonlocal run  # the stages that follow run on from the last of these
         run = _StageRunner(cache_dir, resume, say, _fingerprint(photos, clicks))
         tracks = run("features", (params.features,), lambda: build_tracks(photos, clicks, params.features),
-                     _describe_tracks)
+                     lambda t: _describe_tracks(t, _size(photos)))
         return tracks, run("calibration", (params.calibration,),
                            lambda: calibrate_tracks(tracks, _size(photos), params.calibration, clicks.detected()),
                            lambda c: f"K f={c.K[0, 0]:.1f} px (from the {c.report.focal_source}), RMSE "
@@ -163,9 +163,11 @@ def _describe_deformation(deformed) -> str:
             + (f"; mouth interior {mouth.vertices} vertices" if mouth else ""))
 
 
-def _describe_tracks(tracks) -> str:
+def _describe_tracks(tracks, image_size: tuple) -> str:
     s1 = sum(label is not None for label in tracks.labels)
-    return f"{s1} S1 labels, {len(tracks.labels) - s1} S2 tracks, {len(tracks.view)} sightings"
+    size = getattr(tracks.report.s2, "size", ()) if tracks.report else ()
+    reduced = f" (tracked reduced to {size[0]}x{size[1]})" if size and max(size) < max(image_size) else ""
+    return f"{s1} S1 labels, {len(tracks.labels) - s1} S2 tracks, {len(tracks.view)} sightings{reduced}"
 
 
 def _check_labels(clicks: Features, source) -> None:

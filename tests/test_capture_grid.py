@@ -96,6 +96,29 @@ def test_enlarged_images_keep_the_original_spacing_of_corners(tmp_path):
     assert rms[1] < 0.8 * rms[2], rms
 
 
+def test_large_images_are_tracked_reduced_and_lose_nothing(tmp_path):
+    """Above `max_side_px` the tracking's cost grows with the pixels and its accuracy, in
+    angle, no longer does: tracked reduced (here 1536x1152 to 1024x768, as a phone's
+    4000x3000 to 2048x1536), the positions mapped back into the images' pixels, the
+    cameras and the head as good as from the whole images, and the console says so.
+    Measured: focal error 0.03 % against 0.07 %, face RMS 0.0081 both (to 768x576, a
+    small image: 0.93 % and 0.0131)."""
+    make_dataset(load_subject("sample"), tmp_path, SynthParams(views=5, yaw_deg=30.0, noise_px=0.5, size=(1536, 1152)))
+    truth, scan = read_cameras(tmp_path / "cameras.json"), read_mesh(tmp_path / "scan.ply")
+    landmarks = read_landmarks(tmp_path / "landmarks.json")
+    focal, rms, said = {}, {}, {}
+    for side in (0, 1024):
+        tracking = replace(PARAMS.features.tracking, max_side_px=side)
+        params = replace(PARAMS, features=replace(PARAMS.features, tracking=tracking))
+        messages = []
+        result = reconstruct(tmp_path / "images", tmp_path / "features.json", params=params, progress=messages.append)
+        focal[side] = abs(result.cameras.K[0, 0] / truth.K[0, 0] - 1)
+        rms[side] = camera_aligned_face_errors(result.mesh, result.cameras, truth, scan, landmarks, samples=50_000)["rms"]
+        said[side] = any("tracked reduced to 1024x768" in m for m in messages)
+    assert said == {0: False, 1024: True}
+    assert focal[1024] < 0.005 and rms[1024] < 1.2 * rms[0], (focal, rms)
+
+
 @pytest.fixture(scope="module")
 def parted_lips():
     """ict:118, whose lips part (its scan holds surface inside the mouth), and its true cameras."""

@@ -103,7 +103,15 @@ class TrackingParams:
     7,000) and its cameras shared a 0.3° tilt against the head. Measured over the grid's
     21 heads at 640x480, seeds 0 / 1: RMS median 0.0056 / 0.0057 -> 0.0055 / 0.0057, max
     0.0138 / 0.0114 -> 0.0083 / 0.0086, focal error median 0.29 / 0.25 -> 0.17 / 0.21 %,
-    S2 about 3,900 -> 7,900 points, 20 % more time."""
+    S2 about 3,900 -> 7,900 points, 20 % more time. max_side_px: images whose longer side
+    is longer are tracked reduced to it (area averaging), the positions mapped back: the
+    tracking's cost grows with the pixels and its accuracy, in angle, no longer does. A
+    phone's 4000x3000 (9 views, ±40°; `reconstruct`, face RMS aligned by the cameras /
+    focal error), tracked whole -> reduced to 2048x1536: the sample 0.0038 / 0.16 % ->
+    0.0036 / 0.02 %, ict:101 0.0071 / 0.01 % -> 0.0072 / 0.16 %, the sample under the photo
+    preset 0.0061 / 0.58 % -> 0.0056 / 0.55 %; the features 42-47 s -> 9-10 s, the whole
+    run 53-60 s -> 19-25 s, peak memory 1.5-1.6 -> 1.15 GB (reduced to 1024x768: the
+    sample 0.0041 / 0.05 %)."""
     max_corners: int = 4000
     quality: float = 1e-4
     min_distance_px: float = 4.0
@@ -128,15 +136,18 @@ class TrackingParams:
     presmooth_px: float = 1.0
     static_px: float = 2.0
     min_side_px: int = 768
+    max_side_px: int = 2048
 
     def check(self) -> None:
         if (self.max_corners < 1 or self.window_px < 5 or self.levels < 0 or self.patch_px < 3 or self.min_side_px < 0
+                or not (self.max_side_px == 0 or self.max_side_px >= self.min_side_px)
                 or self.neighbours < 2 or self.refine_neighbours < 3 or self.refine_iterations < 1 or min(
                     self.max_back_px, self.band_px, self.min_distance_px, self.weight_sigma, self.max_refine_px,
                     self.contrast_px, self.presmooth_px, self.static_px) <= 0):
             raise InputError("TrackingParams", "max_corners >= 1, window_px >= 5, levels >= 0, "
                                                "patch_px >= 3, neighbours >= 2, refine_neighbours >= 3, "
-                                               "refine_iterations >= 1, min_side_px >= 0 and positive distances are required")
+                                               "refine_iterations >= 1, min_side_px >= 0, max_side_px 0 (none) "
+                                               "or >= min_side_px and positive distances are required")
 
 
 @dataclass(frozen=True)
@@ -144,13 +155,15 @@ class TrackingReport:
     """S2 counts: `seeded` new corners per view; per step (from view a to b, in the order
     taken) `steps` (a, b), `followed` points tracked into b and `kept` those that passed
     every check; `tracks_by_length` {views seen: tracks}; `static` tracks dropped as the
-    still background."""
+    still background; `size` (w, h) of the images as tracked (`TrackingParams.min_side_px`,
+    `max_side_px`)."""
     seeded: list
     steps: list
     followed: list
     kept: list
     tracks_by_length: dict
     static: int = 0
+    size: tuple = ()
 
 
 def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParams(), *,
@@ -163,7 +176,8 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
     response relative to its view's strongest), and the report. Views are seeded
     from the middle outwards: each seeds the corners not already near a track's sighting
     there and follows them towards both ends of the turn. Images smaller than
-    `params.min_side_px` are tracked enlarged, the positions given in the images' pixels."""
+    `params.min_side_px` are tracked enlarged, larger than `params.max_side_px` reduced,
+    the positions given in the images' pixels."""
     params.check()
     factor = math.ceil(params.min_side_px / max(grey[0].shape)) if grey else 1
     if factor > 1:
@@ -172,6 +186,15 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
         spaced = replace(params, min_side_px=0, min_distance_px=params.min_distance_px / factor)
         positions, report = track_points(large, clicks, spaced, scale=scale * factor)
         return resized_pixels(positions, 1 / factor), report
+    if grey and params.max_side_px and max(grey[0].shape) > params.max_side_px:
+        h, w = grey[0].shape
+        reduction = params.max_side_px / max(h, w)
+        size = (round(w * reduction), round(h * reduction))
+        small = [cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in grey]
+        to_small = np.array(size) / (w, h)
+        clicks = [{label: resized_pixels(xy, to_small) for label, xy in view.items()} for view in s1_xy]
+        positions, report = track_points(small, clicks, replace(params, max_side_px=0), scale=scale * reduction)
+        return resized_pixels(positions, 1 / to_small), report
     n = len(grey)
 
     def prepare(view: int):
@@ -206,8 +229,8 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
     seen = np.isfinite(positions[:, :, 0]).sum(axis=1)
     positions = positions[np.argsort(-np.where(seen >= 2, strength, -np.inf), kind="stable")[:int((seen >= 2).sum())]]
     lengths, counts = np.unique(seen[seen >= 2], return_counts=True)
-    return positions, TrackingReport(seeded, steps, followed, kept,
-                                     dict(zip(lengths.tolist(), counts.tolist())), int(static.sum()))
+    return positions, TrackingReport(seeded, steps, followed, kept, dict(zip(lengths.tolist(), counts.tolist())),
+                                     int(static.sum()), grey[0].shape[::-1] if n else ())
 
 
 def static_tracks(positions: np.ndarray, s1_xy: list, still_px: float) -> np.ndarray:
