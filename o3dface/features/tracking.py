@@ -110,7 +110,7 @@ class TrackingParams:
     focal error), tracked whole -> reduced to 2048x1536: the sample 0.0038 / 0.16 % ->
     0.0036 / 0.02 %, ict:101 0.0071 / 0.01 % -> 0.0072 / 0.16 %, the sample under the photo
     preset 0.0061 / 0.58 % -> 0.0056 / 0.55 %; the features 42-47 s -> 9-10 s, the whole
-    run 53-60 s -> 19-25 s, peak memory 1.5-1.6 -> 1.15 GB (reduced to 1024x768: the
+    run 53-60 s -> 19-25 s, peak memory 1.48-1.54 -> 1.06-1.10 GiB (reduced to 1024x768: the
     sample 0.0041 / 0.05 %)."""
     max_corners: int = 4000
     quality: float = 1e-4
