@@ -217,11 +217,10 @@ def run_calibrate(args) -> int:
     if exif is not None:
         print(describe_exif(settings), file=sys.stderr)
 
-    def features_and_calibration(photos, clicks):
-        tracks = build_tracks(photos, clicks, FACE_TRACKS)
-        return tracks, calibrate_tracks(tracks, tuple(size), settings, clicks.detected())
     photos, clicks, tracks, calibration, left_out = calibrate_every_view(
-        photos, clicks, features_and_calibration, lambda line: print(line, file=sys.stderr))
+        photos, clicks, lambda photos, clicks: build_tracks(photos, clicks, FACE_TRACKS),
+        lambda photos, clicks, tracks: calibrate_tracks(tracks, tuple(size), settings, clicks.detected()),
+        lambda line: print(line, file=sys.stderr))
     warnings = calibration_warnings(calibration, exif)
     for warning in warnings:
         print(f"warning: {warning}", file=sys.stderr)

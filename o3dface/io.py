@@ -234,12 +234,26 @@ def read_image(path: str | Path) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
+#: Photographs' formats OpenCV does not decode: a phone's HEIC, a camera's raw files.
+UNREAD_SUFFIXES = (".heic", ".heif", ".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2")
 
 
 def image_files(folder: str | Path) -> list[Path]:
-    """The photographs in `folder` (by their suffix, any case), sorted by name."""
-    return sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    """The photographs in `folder` (by their suffix, any case), sorted by name; hidden
+    files are not (a Mac's "._IMG_1000.JPG" beside each photograph copied to another
+    disk carries the suffix and no image)."""
+    return sorted(p for p in Path(folder).iterdir()
+                  if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))
+
+
+def unread_photographs(folder: str | Path) -> list[Path]:
+    """The photographs in `folder` in a format that is not read (`UNREAD_SUFFIXES`) and
+    without a readable one of the same name beside them (a camera writing raw and JPEG
+    both: the JPEG is read)."""
+    readable = {p.stem for p in image_files(folder)}
+    return sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in UNREAD_SUFFIXES
+                  and not p.name.startswith(".") and p.stem not in readable)
 
 
 def image_folder(folder: str | Path) -> Path:
@@ -298,6 +312,11 @@ def load_images(images) -> dict[str, np.ndarray]:
         folder = Path(images)
         if not folder.is_dir():
             raise InputError(folder, "image folder not found")
+        unread = unread_photographs(folder)
+        if unread:
+            names = ", ".join(p.name for p in unread[:3]) + (f" and {len(unread) - 3} more" if len(unread) > 3 else "")
+            raise InputError(folder, f"holds photographs in a format that is not read ({names}): save them as "
+                                     f"JPEG or PNG ({', '.join(IMAGE_SUFFIXES)})")
         images = image_files(folder)
         if not images:
             raise InputError(folder, f"holds no images ({', '.join(IMAGE_SUFFIXES)})")

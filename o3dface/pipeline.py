@@ -113,16 +113,18 @@ def reconstruct(images, features, generic: str | None = None, *,
     generic_head = load_generic(params.generic)
     run = None
 
-    def features_and_calibration(photos, clicks):
+    def track(photos, clicks):
         nonlocal run  # the stages that follow run on from the last of these
         run = _StageRunner(cache_dir, resume, say, _fingerprint(photos, clicks))
-        tracks = run("features", (params.features,), lambda: build_tracks(photos, clicks, params.features),
-                     lambda t: _describe_tracks(t, _size(photos)))
-        return tracks, run("calibration", (params.calibration,),
-                           lambda: calibrate_tracks(tracks, _size(photos), params.calibration, clicks.detected()),
-                           lambda c: f"K f={c.K[0, 0]:.1f} px (from the {c.report.focal_source}), RMSE "
-                                     f"{c.rmse:.2f} px, {c.report.n_points} points" + describe_distortion(c))
-    photos, clicks, tracks, calibration, left_out = calibrate_every_view(photos, clicks, features_and_calibration, say)
+        return run("features", (params.features,), lambda: build_tracks(photos, clicks, params.features),
+                   lambda t: _describe_tracks(t, _size(photos)))
+
+    def calibrate_views(photos, clicks, tracks):
+        return run("calibration", (params.calibration,),
+                   lambda: calibrate_tracks(tracks, _size(photos), params.calibration, clicks.detected()),
+                   lambda c: f"K f={c.K[0, 0]:.1f} px (from the {c.report.focal_source}), RMSE "
+                             f"{c.rmse:.2f} px, {c.report.n_points} points" + describe_distortion(c))
+    photos, clicks, tracks, calibration, left_out = calibrate_every_view(photos, clicks, track, calibrate_views, say)
     warnings = calibration_warnings(calibration, exif)
     for warning in warnings:
         say(f"warning: {warning}")

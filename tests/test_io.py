@@ -70,6 +70,28 @@ def test_images_of_different_sizes_name_the_odd_one(tmp_path):
     assert "b.png" in str(err.value)
 
 
+def test_a_folder_s_hidden_files_and_webp_photographs(tmp_path):
+    """A Mac copying photographs to another disk leaves "._NAME" beside each, with the
+    photograph's suffix and no image: not read. WebP photographs are."""
+    for name in ("IMG_1.jpg", "IMG_2.JPG", "IMG_3.webp"):
+        io.write_image(tmp_path / name, np.random.default_rng(0).integers(0, 255, (24, 32, 3), dtype=np.uint8))
+    (tmp_path / "._IMG_1.jpg").write_bytes(b"\x00\x05\x16\x07\x00\x02\x00\x00Mac OS X")
+    (tmp_path / ".DS_Store").write_bytes(b"\x00\x00\x00\x01Bud1")
+    assert [p.name for p in io.image_files(tmp_path)] == ["IMG_1.jpg", "IMG_2.JPG", "IMG_3.webp"]
+    assert sorted(io.load_images(tmp_path)) == ["IMG_1.jpg", "IMG_2.JPG", "IMG_3.webp"]
+
+
+def test_photographs_in_a_format_not_read_are_named_unless_a_jpeg_twin_is_there(tmp_path):
+    for name in ("IMG_1.jpg", "IMG_2.jpg", "IMG_3.jpg"):
+        png(tmp_path / name)
+    (tmp_path / "IMG_1.CR2").write_bytes(b"II*\x00\x10\x00\x00\x00CR")
+    assert sorted(io.load_images(tmp_path)) == ["IMG_1.jpg", "IMG_2.jpg", "IMG_3.jpg"]  # raw + JPEG: the JPEG
+    (tmp_path / "IMG_4.HEIC").write_bytes(b"\x00\x00\x00\x18ftypheic")
+    with pytest.raises(io.InputError, match=r"not read \(IMG_4.HEIC\): save them as JPEG or PNG") as err:
+        io.load_images(tmp_path)
+    assert str(tmp_path) in str(err.value)
+
+
 # ------------------------------------------------------------------ features.json
 def test_features_round_trip(tmp_path):
     feats = io.Features((32, 24), {"nose_tip": {"a.png": np.array([3.0, 4.5]), "b.png": np.array([1.0, 1.0])},

@@ -14,6 +14,7 @@ from ..features.points import Tracks
 from ..errors import DegenerateInputError
 from ..io import Cameras, Features, View, exif_focal_px
 from .calibrate import Calibration, CalibrationParams, calibrate
+from .projective import homography_parallax
 
 
 def with_exif_focal(calibration: CalibrationParams, photo_files) -> CalibrationParams:
@@ -89,19 +90,55 @@ def describe_unfitted(unfitted: dict[str, str]) -> list[str]:
             for view, why in unfitted.items()]
 
 
-def calibrate_every_view(photos: dict, clicks: Features, features_and_calibration: Callable,
+SAME_POSE_PX = 0.3  # parallax (px per 1024 px of image) below which two views show one pose
+
+
+def repeated_views(tracks: Tracks, size: tuple[int, int]) -> dict[str, str]:
+    """{view: why} for the views that show the head as the view before them along the turn
+    does: the tracks both hold fit one homography within SAME_POSE_PX (median), i.e.
+    about a degree of turn or less. A photograph copied, or a burst of a head held
+    still, gave tracks seen in those two views alone with no depth, and the calibration
+    was singular ("the focal length is undetermined (±inf %)"); views 2.5° apart (33 over
+    ±40°) measure 0.70-0.76 px, the same view with sensor noise 0.17 px. Of each such pair
+    the view with the longer name ("IMG_1 copy.jpg"), or of names as long the later, is
+    named; a run of them (video frames) is thinned to views that far apart."""
+    limit = SAME_POSE_PX * max(size) / 1024
+    by_view = [tracks.view == i for i in range(len(tracks.views))]
+    repeated, kept = {}, 0
+    for i in range(1, len(tracks.views)):
+        common, at_kept, at_i = np.intersect1d(tracks.track[by_view[kept]], tracks.track[by_view[i]],
+                                               return_indices=True)
+        parallax = homography_parallax(tracks.xy[by_view[kept]][at_kept], tracks.xy[by_view[i]][at_i]) \
+            if len(common) >= MIN_VIEW_INLIERS else np.inf
+        if parallax >= limit:
+            kept = i
+            continue
+        first, later = sorted((tracks.views[kept], tracks.views[i]), key=lambda name: (len(name), name))
+        repeated[later] = f"shows the head as {first} does ({parallax:.2f} px of parallax over {len(common)} points)"
+        kept = tracks.views.index(first)
+    return repeated
+
+
+def calibrate_every_view(photos: dict, clicks: Features, track: Callable, calibrate_views: Callable,
                          say: Callable[[str], None]) -> tuple[dict, Features, Tracks, Calibration, list[str]]:
-    """`features_and_calibration(photos, clicks) -> (tracks, calibration)`, again without the
-    views whose cameras it did not determine (`unfitted_views`, each said as a warning)
-    until it determines every one: (photos, clicks, tracks, calibration, the warnings)."""
+    """`track(photos, clicks) -> Tracks` and `calibrate_views(photos, clicks, tracks) ->
+    Calibration`, again without the views that repeat the one before them
+    (`repeated_views`) and then without those whose cameras the calibration did not
+    determine (`unfitted_views`), each said as a warning, until every view is calibrated:
+    (photos, clicks, tracks, calibration, the warnings)."""
     left_out = []
     while True:
-        tracks, calibration = features_and_calibration(photos, clicks)
-        unfitted = unfitted_views(calibration, tracks)
-        if not unfitted:
-            return photos, clicks, tracks, calibration, left_out
-        photos, clicks = without_views(photos, clicks, unfitted)
-        for line in describe_unfitted(unfitted):
+        tracks = track(photos, clicks)
+        dropped = repeated_views(tracks, next(iter(photos.values())).shape[1::-1])
+        lines = [f"{view} left out: it {why}; the other views calibrated" for view, why in dropped.items()]
+        if not dropped:
+            calibration = calibrate_views(photos, clicks, tracks)
+            dropped = unfitted_views(calibration, tracks)
+            if not dropped:
+                return photos, clicks, tracks, calibration, left_out
+            lines = describe_unfitted(dropped)
+        photos, clicks = without_views(photos, clicks, dropped)
+        for line in lines:
             say(f"warning: {line}")
             left_out.append(line)
 
