@@ -3,7 +3,8 @@ standard one reconstruct, every clicked label among the S1 points, the model clo
 scan. Small images (768x768) and the coarse generic head keep it quick; the bounds are
 the grid's goals for the harder captures, with room for the smaller images. Also the
 grid's split of the error between the surface the views see and the surface they do not,
-and small images tracked enlarged."""
+small images tracked enlarged, large ones reduced and small faces at their own scale."""
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -13,6 +14,8 @@ import pytest
 from bench.bench_conditions import camera_aligned_face_errors
 from o3dface.capture.conditions import conditions_from
 from o3dface.capture.synth import SynthParams, dataset_cameras, load_subject, make_dataset
+from o3dface.errors import DegenerateInputError
+from o3dface.features.tracking import FACE_SPAN_PX
 from o3dface.io import read_cameras, read_features, read_landmarks, read_mesh
 from o3dface.pipeline import ReconstructParams, reconstruct
 from o3dface.raycasting import float_tensor, mesh_scene
@@ -96,13 +99,12 @@ def test_enlarged_images_keep_the_original_spacing_of_corners(tmp_path):
     assert rms[1] < 0.8 * rms[2], rms
 
 
-def test_large_images_are_tracked_reduced_and_lose_nothing(tmp_path):
+def test_large_images_are_tracked_at_the_face_s_scale_reduced_and_lose_nothing(tmp_path):
     """Above `max_side_px` the tracking's cost grows with the pixels and its accuracy, in
-    angle, no longer does: tracked reduced (here 1536x1152 to 1024x768, as a phone's
-    4000x3000 to 2048x1536), the positions mapped back into the images' pixels, the
-    cameras and the head as good as from the whole images, and the console says so.
-    Measured: focal error 0.03 % against 0.07 %, face RMS 0.0081 both (to 768x576, a
-    small image: 0.93 % and 0.0131)."""
+    angle, no longer does: tracked reduced until the face spans as in a standard capture
+    of that size (here 1536x1152 with the cap at 1024, as a phone's 4000x3000 under 2048),
+    the positions mapped back into the images' pixels, the cameras and the head about as
+    good as from the whole images, and the console says so."""
     make_dataset(load_subject("sample"), tmp_path, SynthParams(views=5, yaw_deg=30.0, noise_px=0.5, size=(1536, 1152)))
     truth, scan = read_cameras(tmp_path / "cameras.json"), read_mesh(tmp_path / "scan.ply")
     landmarks = read_landmarks(tmp_path / "landmarks.json")
@@ -114,9 +116,33 @@ def test_large_images_are_tracked_reduced_and_lose_nothing(tmp_path):
         result = reconstruct(tmp_path / "images", tmp_path / "features.json", params=params, progress=messages.append)
         focal[side] = abs(result.cameras.K[0, 0] / truth.K[0, 0] - 1)
         rms[side] = camera_aligned_face_errors(result.mesh, result.cameras, truth, scan, landmarks, samples=50_000)["rms"]
-        said[side] = any("tracked reduced to 1024x768" in m for m in messages)
-    assert said == {0: False, 1024: True}
-    assert focal[1024] < 0.005 and rms[1024] < 1.2 * rms[0], (focal, rms)
+        said[side] = [m for m in messages if "tracked reduced to" in m]
+    clicks = read_features(tmp_path / "features.json")
+    span = np.median([np.ptp([per_view[v] for per_view in clicks.points.values() if v in per_view], axis=0).max()
+                      for v in clicks.views()])
+    assert not said[0] and len(said[1024]) == 1
+    w, h = map(int, re.search(r"tracked reduced to (\d+)x(\d+)", said[1024][0]).groups())
+    assert abs(w / 1536 - FACE_SPAN_PX / span) < 0.01 and abs(h / w - 0.75) < 0.01  # the labels as clicked, not refined
+    # measured: focal error 0.43 % against 0.07 %, face RMS 0.0071 against 0.0081 (5 views)
+    assert focal[1024] < 0.01 and rms[1024] < 1.2 * rms[0], (focal, rms)
+
+
+def test_a_face_small_in_its_frame_is_tracked_at_its_own_scale(tmp_path, monkeypatch):
+    """A webcam's 1920x1080 with the head a third of the frame (the labels spanning 180 px):
+    sized for the image, the tracker's windows and spacing left a few hundred tracks and
+    no camera (9 views over ±40°: face RMS 0.1154, focal error 5.44 %, accepted); at the
+    face's scale (`FACE_LIMIT`) the capture reconstructs."""
+    import o3dface.features.tracking as tracking
+    make_dataset(load_subject("sample"), tmp_path, SynthParams(views=5, yaw_deg=30.0, noise_px=0.5, size=(1920, 1080),
+                                                               fill=0.3))
+    truth = read_cameras(tmp_path / "cameras.json")
+    result = reconstruct(tmp_path / "images", tmp_path / "features.json", params=PARAMS, progress=lambda m: None)
+    rms = camera_aligned_face_errors(result.mesh, result.cameras, truth, read_mesh(tmp_path / "scan.ply"),
+                                     read_landmarks(tmp_path / "landmarks.json"), samples=50_000)["rms"]
+    assert abs(result.cameras.K[0, 0] / truth.K[0, 0] - 1) < 0.02 and rms < 0.03  # measured 1.02 %, 0.0237
+    monkeypatch.setattr(tracking, "FACE_LIMIT", np.inf)  # sized for the image, as before
+    with pytest.raises(DegenerateInputError, match="no real camera"):
+        reconstruct(tmp_path / "images", tmp_path / "features.json", params=PARAMS, progress=lambda m: None)
 
 
 @pytest.fixture(scope="module")

@@ -23,12 +23,10 @@ from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from ..io import Features
-from .tracking import (TrackingParams, TrackingReport, affine_prediction, clicks_by_view, consistent_disparity,
-                       epipolar_distance, equalised, face_mask, fundamental_magsac, harris_corners,
-                       ncc_patches, shared_clicks, track_points)
+from .tracking import (BASE_SIZE_PX, TrackingParams, TrackingReport, affine_prediction, clicks_by_view,
+                       consistent_disparity, epipolar_distance, equalised, face_mask, fundamental_magsac,
+                       harris_corners, ncc_patches, shared_clicks, track_points)
 from .view_order import turning_order
-
-BASE_SIZE_PX = 1024.0
 
 
 @dataclass(frozen=True)
@@ -251,8 +249,7 @@ def refine_clicks_report(images: dict, features: Features, *,
 def follow_points_report(images: dict, s1: Features, *,
                          params: TrackingParams = TrackingParams()) -> tuple[Tracks, TrackingReport]:
     names, grey = check_inputs(images, s1)
-    positions, report = track_points([grey[n] for n in names], clicks_by_view(s1, names), params,
-                                     scale=max(s1.size) / BASE_SIZE_PX)
+    positions, report = track_points([grey[n] for n in names], clicks_by_view(s1, names), params)
     track, view = np.nonzero(np.isfinite(positions[:, :, 0]))
     tracks = Tracks(view.astype(np.int64), track.astype(np.int64), positions[track, view],
                     [None] * len(positions), names)

@@ -18,7 +18,8 @@ sighting four views (40°) from its seed is off by 0.11 px (median) with no bias
 
 Also the corner, patch and consistency primitives that S2 matching (`features`) shares.
 Positions follow DESIGN.md (OpenCV pixels); distances are given for a 1024-pixel image
-and scaled with max(w, h) / 1024 (`scale`).
+and scaled with max(w, h) / 1024 (`scale`), or with the face's span where the face is small
+in its frame or the image larger than 2048 pixels (`TrackingParams.max_side_px`).
 """
 from __future__ import annotations
 
@@ -36,6 +37,11 @@ from ..io import resized_pixels
 from ..parallel import in_parallel
 
 
+#: The S1 labels' extent in a view of the standard capture (9 views ±40°, 1024², the head
+#: filling 0.6 of the frame): the sample 374 px, ict:2 386, ict:101 345.
+FACE_SPAN_PX = 370.0
+FACE_LIMIT = 1.6  # a face this many times smaller than its image's size calls for is small in the frame
+BASE_SIZE_PX = 1024.0  # the image side every size in pixels is given for
 REFINE_CHUNK = 256  # sightings re-measured at once: the patch arrays stay in the core's cache (1024: 22 % slower)
 
 
@@ -104,14 +110,22 @@ class TrackingParams:
     21 heads at 640x480, seeds 0 / 1: RMS median 0.0056 / 0.0057 -> 0.0055 / 0.0057, max
     0.0138 / 0.0114 -> 0.0083 / 0.0086, focal error median 0.29 / 0.25 -> 0.17 / 0.21 %,
     S2 about 3,900 -> 7,900 points, 20 % more time. max_side_px: images whose longer side
-    is longer are tracked reduced to it (area averaging), the positions mapped back: the
-    tracking's cost grows with the pixels and its accuracy, in angle, no longer does. A
-    phone's 4000x3000 (9 views, ±40°; `reconstruct`, face RMS aligned by the cameras /
-    focal error), tracked whole -> reduced to 2048x1536: the sample 0.0038 / 0.16 % ->
-    0.0036 / 0.02 %, ict:101 0.0071 / 0.01 % -> 0.0072 / 0.16 %, the sample under the photo
-    preset 0.0061 / 0.58 % -> 0.0056 / 0.55 %; the features 42-47 s -> 9-10 s, the whole
-    run 53-60 s -> 19-25 s, peak memory 1.48-1.54 -> 1.06-1.10 GiB (reduced to 1024x768: the
-    sample 0.0041 / 0.05 %)."""
+    is longer are tracked at the face's scale (`face_scale`), reduced (area averaging) while
+    the face spans more than in a standard capture of this size, the positions mapped back:
+    the tracking's cost grows with the pixels and its accuracy, in angle, no longer does;
+    so are faces small in their frame (the image's scale over FACE_LIMIT x the face's),
+    whose image-sized windows and spacing left a few hundred tracks. 9 views, ±40°
+    (`reconstruct`, face RMS aligned by the cameras / focal error), tracked as the image
+    -> at the face's scale: a phone's 4000x3000, the sample 0.0038 / 0.16 % -> 0.0028-0.0030
+    / 0.02 %, ict:101 0.0071 / 0.01 % -> 0.0065-0.0069 / 0.00 %, the sample under the photo preset
+    0.0061 / 0.58 % -> 0.0045 / 0.12 %, the whole run 53-60 s -> 28-33 s; the head filling
+    a quarter of the frame, 0.0604 / 2.14 % -> 0.0029 / 0.03 %; a webcam's 1920x1080, the
+    head a third of the frame (face span 179 px), 0.1154 / 5.44 % -> 0.0053 / 0.12 %.
+    Reduced to 2048 pixels at the image's scale instead: 0.0036 / 0.02 %, 0.0072 / 0.16 %,
+    0.0056 / 0.55 %, 0.0337 / 1.07 %. The face's scale everywhere was worse where the
+    image's had been measured: 640x480 (enlarged) the sample 0.0039 -> 0.0059, ict:3 0.0058
+    -> 0.0076; the photo preset at 1024² the sample 0.0077 -> 0.0085, ict:3 0.0098 -> 0.0132.
+    """
     max_corners: int = 4000
     quality: float = 1e-4
     min_distance_px: float = 4.0
@@ -167,7 +181,7 @@ class TrackingReport:
 
 
 def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParams(), *,
-                 scale: float = 1.0) -> tuple[np.ndarray, TrackingReport]:
+                 scale: float | None = None) -> tuple[np.ndarray, TrackingReport]:
     """Follow corners through views in turning order.
 
     grey: per view (h, w) grey image (uint8 or float32); s1_xy: per view {label: (2,)
@@ -175,25 +189,33 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
     is not seen, every track seen in two views or more, strongest corner first (its Harris
     response relative to its view's strongest), and the report. Views are seeded
     from the middle outwards: each seeds the corners not already near a track's sighting
-    there and follows them towards both ends of the turn. Images smaller than
-    `params.min_side_px` are tracked enlarged, larger than `params.max_side_px` reduced,
-    the positions given in the images' pixels."""
+    there and follows them towards both ends of the turn. Sizes in pixels are scaled by
+    `scale`, by default the image's longer side over 1024, or the face's span over the
+    standard capture's (`face_scale`) for a face small in its frame (`FACE_LIMIT`) and in
+    images larger than `params.max_side_px`; those are tracked reduced while the face
+    spans more than the standard capture's of that size, images smaller than
+    `params.min_side_px` enlarged, the positions given in the images' pixels."""
     params.check()
-    factor = math.ceil(params.min_side_px / max(grey[0].shape)) if grey else 1
+    side = max(grey[0].shape) if grey else BASE_SIZE_PX
+    face = face_scale(s1_xy, (side,)) if grey else 1.0
+    large = bool(params.max_side_px) and side > params.max_side_px
+    if scale is None:
+        scale = face if large or side / BASE_SIZE_PX > FACE_LIMIT * face else side / BASE_SIZE_PX
+    factor = math.ceil(params.min_side_px / side)
     if factor > 1:
-        large = [cv2.resize(g, None, fx=factor, fy=factor, interpolation=cv2.INTER_LINEAR) for g in grey]
+        enlarged = [cv2.resize(g, None, fx=factor, fy=factor, interpolation=cv2.INTER_LINEAR) for g in grey]
         clicks = [{label: resized_pixels(xy, factor) for label, xy in view.items()} for view in s1_xy]
         spaced = replace(params, min_side_px=0, min_distance_px=params.min_distance_px / factor)
-        positions, report = track_points(large, clicks, spaced, scale=scale * factor)
+        positions, report = track_points(enlarged, clicks, spaced, scale=scale * factor)
         return resized_pixels(positions, 1 / factor), report
-    if grey and params.max_side_px and max(grey[0].shape) > params.max_side_px:
+    reduction = params.max_side_px / BASE_SIZE_PX / face
+    if large and reduction < 1:
         h, w = grey[0].shape
-        reduction = params.max_side_px / max(h, w)
         size = (round(w * reduction), round(h * reduction))
         small = [cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in grey]
         to_small = np.array(size) / (w, h)
         clicks = [{label: resized_pixels(xy, to_small) for label, xy in view.items()} for view in s1_xy]
-        positions, report = track_points(small, clicks, replace(params, max_side_px=0), scale=scale * reduction)
+        positions, report = track_points(small, clicks, replace(params, max_side_px=0), scale=face * reduction)
         return resized_pixels(positions, 1 / to_small), report
     n = len(grey)
 
@@ -231,6 +253,14 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
     lengths, counts = np.unique(seen[seen >= 2], return_counts=True)
     return positions, TrackingReport(seeded, steps, followed, kept, dict(zip(lengths.tolist(), counts.tolist())),
                                      int(static.sum()), grey[0].shape[::-1] if n else ())
+
+
+def face_scale(s1_xy: list, shape: tuple) -> float:
+    """The face's size in these images over the standard capture's: the S1 labels'
+    extent (the larger side of their box, median over the views holding three or more)
+    over `FACE_SPAN_PX`; where no view holds three, the image's longer side over 1024."""
+    spans = [np.ptp(np.array(list(view.values())), axis=0).max() for view in s1_xy if len(view) >= 3]
+    return float(np.median(spans)) / FACE_SPAN_PX if spans else max(shape[:2]) / BASE_SIZE_PX
 
 
 def static_tracks(positions: np.ndarray, s1_xy: list, still_px: float) -> np.ndarray:
