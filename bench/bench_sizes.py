@@ -14,13 +14,12 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from bench.bench_conditions import camera_aligned_face_errors
-from bench.bench_speed import PYCOLMAP, _focal_error, _timed
+from bench.bench_speed import _focal_error, timed_rounds
 from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.io import read_cameras, read_landmarks, read_mesh
 
@@ -45,17 +44,8 @@ def _dataset(size: tuple[int, int]) -> Path:
 
 def _row(size: tuple[int, int], folder: Path) -> dict:
     truth = read_cameras(folder / "cameras.json")
-    runs = {"calibrate": [], "pycolmap": [], "reconstruct": []}
-    peak, out = [], HERE / "runs" / folder.name
-    for _ in range(RUNS):
-        runs["calibrate"].append(_timed([sys.executable, "-m", "o3dface", "calibrate", str(folder),
-                                         "--out", str(out / "ours.json")])[0])
-        runs["pycolmap"].append(_timed([sys.executable, "-c", PYCOLMAP, str(folder), str(out / "pycolmap.json")])[0])
-        seconds, rss = _timed([sys.executable, "-m", "o3dface", "reconstruct", str(folder),
-                               "--out", str(out / "reconstruction")])
-        runs["reconstruct"].append(seconds)
-        peak.append(rss)
-    median = {k: float(np.median([v for v in values if v is not None] or [np.nan])) for k, values in runs.items()}
+    out = HERE / "runs" / folder.name
+    median, peak = timed_rounds(folder, out, RUNS)
     recon = out / "reconstruction"
     report = json.loads((recon / "report.json").read_text())
     rms = camera_aligned_face_errors(read_mesh(recon / "head.ply"), read_cameras(recon / "cameras.json"), truth,
@@ -64,7 +54,7 @@ def _row(size: tuple[int, int], folder: Path) -> dict:
     return {"size": f"{size[0]}x{size[1]}", "megapixels": size[0] * size[1] / 1e6, "runs": RUNS,
             "calibrate_s": median["calibrate"], "pycolmap_s": median["pycolmap"],
             "vs_pycolmap": median["calibrate"] / median["pycolmap"], "reconstruct_s": median["reconstruct"],
-            "features_s": report["stages"]["features"]["seconds"], "peak_gib": max(peak) / 2**20,
+            "features_s": report["stages"]["features"]["seconds"], "peak_gib": peak / 2**20,
             "s2_tracks": report["s2_points"], "face_rms": rms,
             "focal_err_pct": _focal_error(out / "ours.json", truth),
             "pycolmap_focal_err_pct": _focal_error(out / "pycolmap.json", truth)}

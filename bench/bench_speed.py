@@ -66,10 +66,12 @@ def _dataset(capture: str, views: int, conditions: CaptureConditions) -> Path:
     return folder
 
 
-def _row(capture: str, views: int, folder: Path, rounds: int) -> dict:
-    truth = read_cameras(folder / "cameras.json")
+def timed_rounds(folder: Path, out: Path, rounds: int) -> tuple[dict, int]:
+    """`rounds` of `o3dface calibrate`, pycolmap's whole run and `o3dface reconstruct` on
+    `folder`, in turn, writing into `out`: the median wall seconds of each (NaN where every
+    run failed) and reconstruct's peak resident KiB."""
     runs = {"calibrate": [], "pycolmap": [], "reconstruct": []}
-    peak, out = [], HERE / "runs" / folder.name
+    peak = []
     for _ in range(rounds):
         runs["calibrate"].append(_timed([sys.executable, "-m", "o3dface", "calibrate", str(folder),
                                          "--out", str(out / "ours.json")])[0])
@@ -78,12 +80,19 @@ def _row(capture: str, views: int, folder: Path, rounds: int) -> dict:
                                "--out", str(out / "reconstruction")])
         runs["reconstruct"].append(seconds)
         peak.append(rss)
-    stages = json.loads((out / "reconstruction" / "report.json").read_text())["stages"]
     median = {k: float(np.median([v for v in values if v is not None] or [np.nan])) for k, values in runs.items()}
+    return median, max(peak)
+
+
+def _row(capture: str, views: int, folder: Path, rounds: int) -> dict:
+    truth = read_cameras(folder / "cameras.json")
+    out = HERE / "runs" / folder.name
+    median, peak = timed_rounds(folder, out, rounds)
+    stages = json.loads((out / "reconstruction" / "report.json").read_text())["stages"]
     return {"capture": capture, "views": views, "runs": rounds, "calibrate_s": median["calibrate"], "pycolmap_s": median["pycolmap"],
             "vs_pycolmap": median["calibrate"] / median["pycolmap"], "reconstruct_s": median["reconstruct"],
             "features_s": stages["features"]["seconds"], "calibration_s": stages["calibration"]["seconds"],
-            "peak_gib": max(peak) / 2**20,
+            "peak_gib": peak / 2**20,
             "focal_err_pct": _focal_error(out / "ours.json", truth),
             "pycolmap_focal_err_pct": _focal_error(out / "pycolmap.json", truth)}
 

@@ -11,6 +11,7 @@ from typing import Callable, Collection
 import numpy as np
 
 from ..features.points import Tracks
+from ..features.tracking import BASE_SIZE_PX
 from ..errors import DegenerateInputError
 from ..io import Cameras, Features, View, exif_focal_px
 from .calibrate import Calibration, CalibrationParams, calibrate
@@ -102,7 +103,7 @@ def repeated_views(tracks: Tracks, size: tuple[int, int]) -> dict[str, str]:
     ±40°) measure 0.70-0.76 px, the same view with sensor noise 0.17 px. Of each such pair
     the view with the longer name ("IMG_1 copy.jpg"), or of names as long the later, is
     named; a run of them (video frames) is thinned to views that far apart."""
-    limit = SAME_POSE_PX * max(size) / 1024
+    limit = SAME_POSE_PX * max(size) / BASE_SIZE_PX
     by_view = [tracks.view == i for i in range(len(tracks.views))]
     repeated, kept = {}, 0
     for i in range(1, len(tracks.views)):

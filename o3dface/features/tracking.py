@@ -197,7 +197,7 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
     `params.min_side_px` enlarged, the positions given in the images' pixels."""
     params.check()
     side = max(grey[0].shape) if grey else BASE_SIZE_PX
-    face = face_scale(s1_xy, (side,)) if grey else 1.0
+    face = face_scale(s1_xy, side) if grey else 1.0
     large = bool(params.max_side_px) and side > params.max_side_px
     if scale is None:
         scale = face if large or side / BASE_SIZE_PX > FACE_LIMIT * face else side / BASE_SIZE_PX
@@ -255,12 +255,12 @@ def track_points(grey: list, s1_xy: list, params: TrackingParams = TrackingParam
                                      int(static.sum()), grey[0].shape[::-1] if n else ())
 
 
-def face_scale(s1_xy: list, shape: tuple) -> float:
+def face_scale(s1_xy: list, side: int) -> float:
     """The face's size in these images over the standard capture's: the S1 labels'
     extent (the larger side of their box, median over the views holding three or more)
-    over `FACE_SPAN_PX`; where no view holds three, the image's longer side over 1024."""
+    over `FACE_SPAN_PX`; where no view holds three, the images' longer `side` over 1024."""
     spans = [np.ptp(np.array(list(view.values())), axis=0).max() for view in s1_xy if len(view) >= 3]
-    return float(np.median(spans)) / FACE_SPAN_PX if spans else max(shape[:2]) / BASE_SIZE_PX
+    return float(np.median(spans)) / FACE_SPAN_PX if spans else side / BASE_SIZE_PX
 
 
 def static_tracks(positions: np.ndarray, s1_xy: list, still_px: float) -> np.ndarray:
