@@ -16,10 +16,8 @@ import json
 import os
 from pathlib import Path
 
-import numpy as np
-
 from bench.bench_conditions import camera_aligned_face_errors
-from bench.bench_speed import _focal_error, timed_rounds
+from bench.bench_speed import _focal_error, cost_exponents, timed_rounds
 from o3dface.capture.synth import SynthParams, load_subject, make_dataset
 from o3dface.io import read_cameras, read_landmarks, read_mesh
 
@@ -65,7 +63,5 @@ def _exponents(rows: list[dict]) -> list[dict]:
     first, last = rows[0], rows[-1]
     if first is last:
         return []
-    ratio = np.log(last["megapixels"] / first["megapixels"])
-    exponent = lambda key: float(np.log(last[key] / first[key]) / ratio) if last[key] and first[key] else None
-    return [{"size": f"exponent {first['size']}->{last['size']}", **{key: exponent(key) for key in
-             ("calibrate_s", "pycolmap_s", "reconstruct_s", "features_s")}}]
+    return [{"size": f"exponent {first['size']}->{last['size']}",
+             **cost_exponents(first, last, "megapixels", ("calibrate_s", "pycolmap_s", "reconstruct_s", "features_s"))}]

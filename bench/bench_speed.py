@@ -122,10 +122,13 @@ def _exponents(rows: list[dict]) -> list[dict]:
     first, last = min(rows, key=lambda r: r["views"]), max(rows, key=lambda r: r["views"])
     if first is last:
         return []
-    ratio = np.log(last["views"] / first["views"])
-    exponent = lambda key: (float(np.log(last[key] / first[key]) / ratio)
-                            if last[key] and first[key] else None)
-    return [{"capture": f"{first['capture']}: exponent {first['views']}->{last['views']} views",
-             "views": None, "calibrate_s": exponent("calibrate_s"), "pycolmap_s": exponent("pycolmap_s"),
-             "reconstruct_s": exponent("reconstruct_s"), "features_s": exponent("features_s"),
-             "calibration_s": exponent("calibration_s")}]
+    return [{"capture": f"{first['capture']}: exponent {first['views']}->{last['views']} views", "views": None,
+             **cost_exponents(first, last, "views",
+                              ("calibrate_s", "pycolmap_s", "reconstruct_s", "features_s", "calibration_s"))}]
+
+
+def cost_exponents(first: dict, last: dict, over: str, keys) -> dict:
+    """{key: log(last[key] / first[key]) / log(last[over] / first[over])} (None where a
+    time is missing): how each cost grows with `over` (views, pixels)."""
+    ratio = np.log(last[over] / first[over])
+    return {key: float(np.log(last[key] / first[key]) / ratio) if last[key] and first[key] else None for key in keys}

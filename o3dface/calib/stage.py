@@ -130,9 +130,10 @@ def calibrate_every_view(photos: dict, clicks: Features, track: Callable, calibr
     left_out = []
     while True:
         tracks = track(photos, clicks)
-        dropped = repeated_views(tracks, next(iter(photos.values())).shape[1::-1])
-        lines = [f"{view} left out: it {why}; the other views calibrated" for view, why in dropped.items()]
-        if not dropped:
+        dropped = repeated_views(tracks, clicks.size)
+        if dropped:
+            lines = [f"{view} left out: it {why}; the other views calibrated" for view, why in dropped.items()]
+        else:
             calibration = calibrate_views(photos, clicks, tracks)
             dropped = unfitted_views(calibration, tracks)
             if not dropped:
