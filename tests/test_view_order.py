@@ -1,10 +1,15 @@
-"""The views' turning order comes from the S1 clicks, whatever the files are called."""
+"""The views' turning order comes from the S1 clicks and the images, whatever the files
+are called."""
+import json
+from itertools import permutations
+
+import cv2
 import numpy as np
 import pytest
 
-from o3dface.capture.synth import SAMPLE_DIR
-from o3dface.features.view_order import turning_order, view_dissimilarity
-from o3dface.io import Cameras, Features, View, read_landmarks
+from o3dface.capture.synth import SAMPLE_DIR, SynthParams, load_subject, make_dataset
+from o3dface.features.view_order import EXACT_VIEWS, shortest_chain, turning_order, view_dissimilarity
+from o3dface.io import Cameras, Features, View, read_features, read_image, read_landmarks
 from o3dface.render import intrinsics, orbit_pose
 
 
@@ -63,3 +68,47 @@ def test_two_wrong_clicks_in_one_view_leave_the_order(seed):
         angle = rng.uniform(0, 2 * np.pi)
         clicks.points[label][view] = clicks.points[label][view] + rng.uniform(20, 30) * np.array([np.cos(angle), np.sin(angle)])
     assert turning_order(clicks, sorted(names)) in (names, names[::-1])
+
+
+@pytest.fixture(scope="module")
+def looked_down_on(tmp_path_factory):
+    """ict:104 turning ±40° under a camera 20° above its eyes, 9 views of 512²: the far
+    eye's corners and the mouth's far corner hidden in the outer views, which leaves the
+    clicks' affine residuals alone ambiguous about where the outer views on one side go."""
+    out = tmp_path_factory.mktemp("order") / "ict104"
+    make_dataset(load_subject("ict:104"), out, SynthParams(views=9, yaw_deg=40, pitch_deg=20, noise_px=0.5,
+                                                           size=(512, 512), seed=0))
+    record = json.loads((out / "synth.json").read_text())
+    names = sorted(record["views"], key=lambda n: record["views"][n]["turn_index"])
+    grey = {n: cv2.cvtColor(read_image(out / "images" / n), cv2.COLOR_RGB2GRAY) for n in names}
+    return read_features(out / "features.json"), names, grey
+
+
+def test_the_images_matches_put_the_views_in_turning_order(looked_down_on):
+    features, names, grey = looked_down_on
+    shuffled = [names[i] for i in np.random.default_rng(0).permutation(len(names))]
+    clicks_only = turning_order(features, shuffled)
+    assert clicks_only not in (names, names[::-1])          # (the order the clicks alone give)
+    assert turning_order(features, shuffled, grey) in (names, names[::-1])
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_shortest_chain_is_exact_for_few_views(seed):
+    D = np.random.default_rng(seed).uniform(0.1, 1.0, (7, 7))
+    D = (D + D.T) / 2
+    np.fill_diagonal(D, 0.0)
+    best = min(sum(D[p[k], p[k + 1]] for k in range(6)) for p in permutations(range(7)))
+    path = shortest_chain(D)
+    assert sorted(path.tolist()) == list(range(7))
+    assert D[path[:-1], path[1:]].sum() == pytest.approx(best)
+
+
+def test_a_view_left_at_the_end_of_a_long_chain_is_moved_inside():
+    """Beyond EXACT_VIEWS: a view whose neighbours the greedy chain passed goes back
+    between them (a segment move; reversing segments alone cannot put it there)."""
+    n = EXACT_VIEWS + 8
+    yaw = np.linspace(-40.0, 40.0, n)
+    D = np.abs(yaw[:, None] - yaw[None, :])
+    D[10, [9, 11]] = D[[9, 11], 10] = 9.0     # view 10 looks less like 9 and 11 than they do each other
+    path = shortest_chain(D)
+    assert path.tolist() in (list(range(n)), list(range(n))[::-1])

@@ -310,7 +310,7 @@ def check_inputs(images: dict, features: Features) -> tuple[list, list]:
             if not (-0.5 <= x <= w - 0.5 and -0.5 <= y <= h - 0.5):
                 raise InputError(f"features.{label}.{view}", f"({x:g}, {y:g}) lies outside the {w}x{h} image")
     grey = {n: cv2.cvtColor(np.asarray(images[n], np.uint8), cv2.COLOR_RGB2GRAY) for n in names}
-    return turning_order(features, names), grey
+    return turning_order(features, names, grey), grey
 
 
 # ---------------------------------------------------------------- S1 helpers
