@@ -1,6 +1,8 @@
 """What photo-like captures add to the tracks and how the calibration copes: the still
 room behind the head, the moving lips and jaw of a talking subject."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -90,8 +92,13 @@ def test_suspect_tracks_that_turn_out_rigid_rejoin_the_adjustment():
 
 def test_a_moving_jaw_is_named_in_a_warning_with_the_remedy():
     scene, lower, sightings = _talking_scene()
-    warnings = calibration_warnings(calibrate(sightings, scene.image_size, suspect=lower))
+    calibration = calibrate(sightings, scene.image_size, suspect=lower)
+    warnings = calibration_warnings(calibration)
     assert len(warnings) == 1 and f"{lower.sum()} tracks" in warnings[0] and "--focal" in warnings[0]
+    swept = replace(calibration, report=replace(calibration.report, focal_source="sweep"))
+    assert "tens of per cent" in calibration_warnings(swept)[0] and "--focal" in calibration_warnings(swept)[0]
+    given = replace(calibration, report=replace(calibration.report, focal_source="user"))
+    assert "--focal" not in calibration_warnings(given)[0]
 
 
 def test_a_suspect_mask_of_the_wrong_length_is_an_input_error():

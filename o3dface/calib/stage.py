@@ -150,7 +150,9 @@ def calibration_warnings(calibration: Calibration, exif_focal: float | None = No
     and jaw held out as not rigid with the rest mean a face that moved between the views
     (talking): the rest then still moves a little with it, and the focal length comes out a
     few per cent off (the photo preset on ict:1-3: 1.8-8 %, against 0.02-0.04 % for the
-    same captures without expressions), a bias its standard deviation does not show. A
+    same captures without expressions), a bias its standard deviation does not show; found
+    by the sweep, where the self-calibration found no camera, it can be tens of per cent
+    off (the photo preset at 640x480: 4-29 %, with deviations of 0.7-2.9 %). A
     self-calibration refused and replaced by the EXIF's focal length says so; one that
     lands more than EXIF_DISAGREES from the EXIF's is named beside it; a lens distortion
     asked for and not estimated says why."""
@@ -171,9 +173,15 @@ def calibration_warnings(calibration: Calibration, exif_focal: float | None = No
     if report.n_held_out:
         warnings.append(f"{report.n_held_out} tracks of the lips and jaw moved apart from the rest of the head "
                         "between the views (a talking subject?) and were left out of the calibration" +
-                        ("; the focal length may still be a few per cent off: give it with --focal PX or --fov DEG "
-                         "if it is known" if report.focal_source == "self-calibration" else ""))
+                        _focal_caveat(report.focal_source))
     return warnings
+
+
+def _focal_caveat(source: str) -> str:
+    """How far off a focal length found on a moving face may be, and the remedy."""
+    off = {"self-calibration": "may still be a few per cent off",
+           "sweep": "was swept, as the self-calibration found no camera, and may be tens of per cent off"}.get(source)
+    return f"; the focal length {off}: give it with --focal PX or --fov DEG if it is known" if off else ""
 
 
 EXIF_DISAGREES = 0.05  # phones round the 35 mm equivalent to a millimetre (26 mm: ±2 %)
