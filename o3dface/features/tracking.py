@@ -419,11 +419,12 @@ def affine_prediction(s1_a: dict, s1_b: dict) -> np.ndarray | None:
     return np.linalg.lstsq(np.hstack([a, np.ones((len(a), 1))]), b, rcond=None)[0].T
 
 
-def fundamental_magsac(a: np.ndarray, b: np.ndarray, threshold_px: float) -> np.ndarray | None:
+def fundamental_magsac(a: np.ndarray, b: np.ndarray, threshold_px: float,
+                       max_iterations: int = 10000) -> np.ndarray | None:
     """(3, 3) fundamental matrix from matched points a, b (n, 2) by OpenCV's MAGSAC, or
     None when it finds none (OpenCV raises on some point sets instead of returning none)."""
     try:
-        F, _ = cv2.findFundamentalMat(a, b, cv2.USAC_MAGSAC, threshold_px, 0.999, 10000)
+        F, _ = cv2.findFundamentalMat(a, b, cv2.USAC_MAGSAC, threshold_px, 0.999, max_iterations)
     except cv2.error:
         return None
     return F if F is not None and F.shape == (3, 3) else None

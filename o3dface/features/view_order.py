@@ -50,8 +50,12 @@ ORB_FEATURES = 800
 ORB_FAST_THRESHOLD = 5
 FACE_SIDE_PX = 400
 MIN_FEATURES = 50
-#: Epipolar distance, in the crops' pixels, within which a match fits its pair's geometry.
+#: Epipolar distance, in the crops' pixels, within which a match fits its pair's geometry,
+#: and MAGSAC's iterations: the share of matches that fit is all the order needs (1,000
+#: instead of the tracker's 10,000: the fit's time over 36 pairs 0.51 -> 0.14 s, the
+#: shares within 0.01).
 MATCH_PX = 1.0
+MATCH_ITERATIONS = 1000
 
 
 def turning_order(features: Features, names: list[str], grey: dict | None = None) -> list[str]:
@@ -125,7 +129,7 @@ def match_dissimilarity(grey: dict, features: Features, names: list[str], near: 
             continue
         a = xy_i[[m.queryIdx for m in matches]]
         b = xy_k[[m.trainIdx for m in matches]]
-        F = fundamental_magsac(a, b, MATCH_PX)
+        F = fundamental_magsac(a, b, MATCH_PX, MATCH_ITERATIONS)
         if F is not None:
             inliers = np.count_nonzero(epipolar_distance(F, a, b) <= MATCH_PX)
             share[i, k] = share[k, i] = inliers / min(len(xy_i), len(xy_k))
