@@ -122,8 +122,9 @@ def reconstruct(images, features, generic: str | None = None, *,
     def calibrate_views(photos, clicks, tracks):
         return run("calibration", (params.calibration,),
                    lambda: calibrate_tracks(tracks, _size(photos), params.calibration, clicks.detected()),
-                   lambda c: f"K f={c.K[0, 0]:.1f} px (from the {c.report.focal_source}), RMSE "
-                             f"{c.rmse:.2f} px, {c.report.n_points} points" + describe_distortion(c))
+                   lambda c: f"K f={c.K[0, 0]:.1f}{_deviation(c.report.intrinsic_std_px[0])} px (from the "
+                             f"{c.report.focal_source}), RMSE {c.rmse:.2f} px, {c.report.n_points} points"
+                             + describe_distortion(c))
     photos, clicks, tracks, calibration, left_out = calibrate_every_view(photos, clicks, track, calibrate_views, say)
     warnings = calibration_warnings(calibration, exif)
     for warning in warnings:
@@ -163,6 +164,11 @@ def _describe_deformation(deformed) -> str:
     return (f"{len(vertices)} vertices; S2: {c.moved} moved, {c.inserted} inserted, "
             f"{c.n_points - c.moved - c.inserted} rejected"
             + (f"; mouth interior {mouth.vertices} vertices" if mouth else ""))
+
+
+def _deviation(std: float) -> str:
+    """' ± std' of an estimated focal length (Gauss-Newton), '' for one held."""
+    return f" ± {std:.1f}" if np.isfinite(std) else ""
 
 
 def _describe_tracks(tracks, image_size: tuple) -> str:

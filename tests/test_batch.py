@@ -9,6 +9,7 @@ pipeline's own resume) and take seconds.
 """
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -90,6 +91,7 @@ def test_progress_is_shown_per_subject_and_overall(first_run):
     assert "3 subjects: 0 finished before, 3 to do" in err
     for stage in ("[1/4] features:", "[2/4] calibration:", "[3/4] deformation:", "[4/4] texture:"):
         assert f"[a] {stage}" in err and f"[b] {stage}" in err
+    assert re.search(r"\[a\] \[2/4\] calibration: K f=\d+\.\d ± \d+\.\d px \(from the self-calibration\)", err)
     assert "[3/3] " in err and "2/3 subjects reconstructed; failed: broken" in err
     assert "dashboard: " in err
 
