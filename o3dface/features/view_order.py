@@ -15,8 +15,9 @@ how unlike they are, each scaled by its median over the pairs and summed:
   epipolar geometry (fewer the more the head turned between them). Nine labels alone are
   few: a talking mouth, lids that hide the eye corners and a wrong click in the same view
   left the frontal view at the end of the chain in 5 of 12 photo-like captures of 9
-  views; with the matches, in none of them (nor in 47 other captures, plain and
-  photo-like, 9 to 33 views).
+  views; with the matches, in none of them, and every capture of 5 to 9 views in order
+  among 200 stored ones, plain and photo-like (17 and 33 views: a few neighbours
+  swapped).
 The order is the shortest chain through every view (a shortest Hamiltonian path on
 those dissimilarities: exact up to EXACT_VIEWS views, by dynamic programming over the
 subsets; beyond, a greedy chain from each view improved by 2-opt and segment moves).
@@ -108,9 +109,10 @@ def view_dissimilarity(features: Features, names: list[str]) -> np.ndarray:
 def match_dissimilarity(grey: dict, features: Features, names: list[str], near: np.ndarray | None = None) -> np.ndarray:
     """(n, n) symmetric, zero diagonal: -log of the share of two views' ORB features in
     the face (around each view's clicks) that match both ways and fit one fundamental
-    matrix (MAGSAC, within MATCH_PX of their epipolar lines), over the smaller feature count; pairs with no such match, or
-    not matched (`near`: (n, m) indices of the views each view is matched with; None:
-    every pair), get -log(1e-3); NaN where a view has fewer than MIN_FEATURES."""
+    matrix (MAGSAC, within MATCH_PX of their epipolar lines), over the smaller feature
+    count. Pairs with no such match, or not matched (`near`: (n, m) indices of the views
+    each view is matched with; None: every pair), get -log(1e-3); NaN where a view has
+    fewer than MIN_FEATURES."""
     n = len(names)
     faces = [_face_features(grey[name], _clicks_of(features, name)) for name in names]
     if near is None:
@@ -235,25 +237,23 @@ def _two_opt(D: np.ndarray, path: np.ndarray) -> np.ndarray:
 def _move_segments(D: np.ndarray, path: np.ndarray) -> np.ndarray:
     """Move a run of one to three views, as it is or reversed, to wherever the path is
     shortest, while a move shortens it (or-opt)."""
-    length = _chain_length(D, path)
-    improved = True
-    while improved:
-        improved = False
-        for size in (1, 2, 3):
-            for start in range(len(path) - size + 1):
-                run, rest = path[start:start + size], np.concatenate([path[:start], path[start + size:]])
-                for piece in (run, run[::-1]):
-                    lengths = [_chain_length(D, np.concatenate([rest[:at], piece, rest[at:]]))
-                               for at in range(len(rest) + 1)]
-                    at = int(np.argmin(lengths))
-                    if lengths[at] < length - 1e-12 * max(length, 1e-300):
-                        path, length, improved = np.concatenate([rest[:at], piece, rest[at:]]), lengths[at], True
-                        break
-                if improved:
-                    break
-            if improved:
-                break
+    while (moved := _shorter_by_a_move(D, path)) is not None:
+        path = moved
     return path
+
+
+def _shorter_by_a_move(D: np.ndarray, path: np.ndarray) -> np.ndarray | None:
+    """The first path found shorter than `path` by moving one run of up to three views, or None."""
+    length = _chain_length(D, path)
+    for size in (1, 2, 3):
+        for start in range(len(path) - size + 1):
+            run, rest = path[start:start + size], np.concatenate([path[:start], path[start + size:]])
+            for piece in (run, run[::-1]):
+                candidates = [np.concatenate([rest[:at], piece, rest[at:]]) for at in range(len(rest) + 1)]
+                best = min(candidates, key=lambda p: _chain_length(D, p))
+                if _chain_length(D, best) < length - 1e-12 * max(length, 1e-300):
+                    return best
+    return None
 
 
 def _two_opt_gain(D: np.ndarray, path: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
@@ -310,7 +310,8 @@ def _face_features(grey: np.ndarray, clicks: np.ndarray) -> tuple[np.ndarray, np
     centre = inside.mean(axis=0)
     mask = np.zeros(crop.shape, np.uint8)
     cv2.fillConvexPoly(mask, cv2.convexHull(((inside - centre) * 1.4 + centre).astype(np.int32)), 255)
-    keypoints, descriptors = cv2.ORB_create(nfeatures=ORB_FEATURES, fastThreshold=ORB_FAST_THRESHOLD).detectAndCompute(crop, mask)
+    orb = cv2.ORB_create(nfeatures=ORB_FEATURES, fastThreshold=ORB_FAST_THRESHOLD)
+    keypoints, descriptors = orb.detectAndCompute(crop, mask)
     if descriptors is None:
         return np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
     return np.float32([k.pt for k in keypoints]), descriptors
