@@ -112,3 +112,13 @@ def test_a_view_left_at_the_end_of_a_long_chain_is_moved_inside():
     D[10, [9, 11]] = D[[9, 11], 10] = 9.0     # view 10 looks less like 9 and 11 than they do each other
     path = shortest_chain(D)
     assert path.tolist() in (list(range(n)), list(range(n))[::-1])
+
+
+def test_a_view_whose_clicks_lie_on_one_point_is_ordered_by_the_clicks_alone(looked_down_on):
+    features, names, grey = looked_down_on
+    points = {label: dict(per_view) for label, per_view in features.points.items()}
+    for label in points:
+        if names[0] in points[label]:
+            points[label][names[0]] = np.array([100.0, 100.0])     # a wrong click file: no face to crop
+    order = turning_order(Features(features.size, points), names, grey)
+    assert sorted(order) == sorted(names)

@@ -298,12 +298,15 @@ def _face_features(grey: np.ndarray, clicks: np.ndarray) -> tuple[np.ndarray, np
     """ORB features (positions in the crop, descriptors) inside the hull of the clicks
     enlarged 1.4 times about their centre, the square crop around them resized to
     FACE_SIDE_PX (the same features whatever the image's size and framing)."""
+    none = np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
     if len(clicks) < 3:
-        return np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
+        return none
     low, high = clicks.min(axis=0), clicks.max(axis=0)
     half = 0.75 * (high - low).max()
     (x0, y0), (x1, y1) = np.maximum(((low + high) / 2 - half).astype(int), 0), ((low + high) / 2 + half).astype(int)
     crop = grey[y0:y1, x0:x1]
+    if min(crop.shape) < 8:  # clicks on top of each other: no face to match
+        return none
     scale = FACE_SIDE_PX / max(crop.shape)
     crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
     inside = (clicks - [x0, y0]) * scale
@@ -313,5 +316,5 @@ def _face_features(grey: np.ndarray, clicks: np.ndarray) -> tuple[np.ndarray, np
     orb = cv2.ORB_create(nfeatures=ORB_FEATURES, fastThreshold=ORB_FAST_THRESHOLD)
     keypoints, descriptors = orb.detectAndCompute(crop, mask)
     if descriptors is None:
-        return np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
+        return none
     return np.float32([k.pt for k in keypoints]), descriptors
