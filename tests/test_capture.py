@@ -7,6 +7,7 @@ import pytest
 
 from o3dface.capture.conditions import PRESETS, CaptureConditions, conditions_from
 from o3dface.capture.lighting import srgb_to_linear
+from o3dface.capture.person import expression_weights
 from o3dface.capture.sensor import noise_std
 from o3dface.capture.synth import SynthParams, _shaped, ict_subject, load_subject, make_dataset
 from o3dface.errors import InputError
@@ -159,6 +160,31 @@ def test_expressions_change_the_face_and_the_scan_is_the_frontal_shape(ict, tmp_
     scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(shape))
     distance = scene.compute_distance(o3d.core.Tensor(np.asarray(scan.vertices, np.float32))).numpy()
     assert distance.max() < 1e-3  # cm: every scan vertex on the reference view's shape
+
+
+def test_expressions_change_nothing_else_in_the_capture(ict, tmp_path):
+    turn = {"wobble_deg": 1.0, "sway": 0.01, "exposure_stops": 0.15}
+    records = {kind: _dataset(ict, tmp_path / "+".join(kind) or "still", views=5, expressions=kind, **turn)[2]
+               for kind in [(), ("blink",), ("talk", "blink")]}
+
+    def drawn(record, key):
+        return [v[key] for _, v in sorted(record["views"].items(), key=lambda item: item[1]["turn_index"])]
+
+    still, blinking, talking = records.values()
+    for key in ("pitch_roll_deg", "exposure_gain"):
+        assert drawn(talking, key) == drawn(blinking, key) == drawn(still, key)
+    assert any(e.get("jawOpen", 0) > 0 for e in drawn(talking, "expression"))
+
+
+def test_the_blinks_are_the_same_with_or_without_talking():
+    names = ["jawOpen", "eyeBlink_L", "eyeBlink_R"]
+    for seed in range(3):
+        talking, blinking = (expression_weights(CaptureConditions(expressions=kind), names, 40,
+                                                np.random.default_rng(seed))
+                             for kind in (("talk", "blink"), ("blink",)))
+        assert (talking[:, 1:] > 0).any()
+        np.testing.assert_array_equal(talking[:, 1:], blinking[:, 1:])
+        assert (talking[:, 0] > 0).all() and not blinking[:, 0].any()
 
 
 def test_an_imperfect_turn_keeps_the_ground_truth_exact(sample, tmp_path):

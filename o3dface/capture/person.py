@@ -11,7 +11,10 @@ from .conditions import CaptureConditions
 
 def expression_weights(conditions: CaptureConditions, names: list[str], n_views: int,
                        rng: np.random.Generator) -> np.ndarray:
-    """(n_views, len(names)) blendshape weights in [0, 1], views in turning order."""
+    """(n_views, len(names)) blendshape weights in [0, 1], views in turning order; each
+    expression from a stream of its own (`rng` spawned), so that the blinks are the same
+    with or without talking."""
+    talk_rng, blink_rng, smile_rng = rng.spawn(3)
     W = np.zeros((n_views, len(names)))
     column = {name: i for i, name in enumerate(names)}
 
@@ -20,18 +23,17 @@ def expression_weights(conditions: CaptureConditions, names: list[str], n_views:
             W[:, column[name]] = values
 
     if "talk" in conditions.expressions:
-        jaw = rng.uniform(0.0, 0.3, n_views)
-        put("jawOpen", jaw)
-        put("mouthFunnel", rng.uniform(0.0, 0.25, n_views) * (rng.uniform(size=n_views) < 0.4))
-        lower = rng.uniform(0.0, 0.3, n_views)
+        put("jawOpen", talk_rng.uniform(0.0, 0.3, n_views))
+        put("mouthFunnel", talk_rng.uniform(0.0, 0.25, n_views) * (talk_rng.uniform(size=n_views) < 0.4))
+        lower = talk_rng.uniform(0.0, 0.3, n_views)
         put("mouthLowerDown_L", lower)
         put("mouthLowerDown_R", lower)
     if "blink" in conditions.expressions:
-        closed = (rng.uniform(size=n_views) < 0.2) * rng.uniform(0.6, 1.0, n_views)
+        closed = (blink_rng.uniform(size=n_views) < 0.2) * blink_rng.uniform(0.6, 1.0, n_views)
         put("eyeBlink_L", closed)
         put("eyeBlink_R", closed)
     if "smile" in conditions.expressions:
-        smile = np.linspace(0.0, rng.uniform(0.3, 0.6), n_views)
+        smile = np.linspace(0.0, smile_rng.uniform(0.3, 0.6), n_views)
         put("mouthSmile_L", smile)
         put("mouthSmile_R", smile)
     return W

@@ -134,7 +134,9 @@ def make_dataset(subject: Subject, out_dir: str | Path, params: SynthParams = Sy
     names = view_names(params, click_rng)
     prepare_output_folder(out, names)
     subject = with_texture_scale(subject, capture.texture_scale)
-    weights = _expressions(subject, capture, params.views, person_rng)
+    # the expressions draw from a stream of their own: a capture with and without them
+    # turns, sways and is lit the same way, so that what they cost is measured alone
+    weights = _expressions(subject, capture, params.views, np.random.default_rng([params.seed, 2]))
     yaws = _view_yaws(params)
     reference = int(np.argmin(np.abs(yaws)))
     scan, landmarks = _shape_truth(subject, None if weights is None else weights[reference])
