@@ -3,7 +3,44 @@
     import o3dface
     result = o3dface.reconstruct("photos/", "photos/features.json", generic="dense")
 """
+import importlib.util
+import sys
+import types
+
 __version__ = "0.1.0"
+
+_PLOTTING = "open3d.visualization.draw_plotly"
+
+
+def _defer_open3d_plotting() -> None:
+    """Open3D's import loads its Plotly/Dash drawing helpers, 0.4 s of every process that
+    reads a mesh, and o3dface never draws with them: until one of them is called, its
+    module stands in as functions that load the real one on first use."""
+    if "open3d" in sys.modules or importlib.util.find_spec("open3d") is None:
+        return
+    deferred = types.ModuleType(_PLOTTING)
+
+    def real():
+        module = sys.modules.get(_PLOTTING)
+        if module is deferred:
+            spec = importlib.util.find_spec("open3d.visualization")
+            path = spec.submodule_search_locations[0] + "/draw_plotly.py"
+            spec = importlib.util.spec_from_file_location(_PLOTTING, path)
+            module = importlib.util.module_from_spec(spec)
+            sys.modules[_PLOTTING] = module
+            spec.loader.exec_module(module)
+        return module
+
+    def on_first_use(name: str):
+        if name.startswith("__"):  # what the import system and tools look up on modules
+            raise AttributeError(name)
+        return lambda *args, **kwargs: getattr(real(), name)(*args, **kwargs)
+
+    deferred.__getattr__ = on_first_use
+    sys.modules[_PLOTTING] = deferred
+
+
+_defer_open3d_plotting()
 
 
 def __getattr__(name: str):
