@@ -38,5 +38,14 @@ class DegenerateInputError(InputError):
     too little rotation, collinear points): refusing beats a wrong result."""
 
 
+class UnplacedViewError(DegenerateInputError):
+    """A view the projective reconstruction cannot place among the others (too few of its
+    sightings reconstructed from them): `view` its index among the observations' views."""
+
+    def __init__(self, view: int, problem: str):
+        self.view = view
+        super().__init__(f"view {view}", problem)
+
+
 class OutputError(O3dfaceError):
     """An output path that would overwrite an input or cannot be written."""

@@ -6,9 +6,13 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from o3dface.calib.calibrate import CalibrationParams
 from o3dface.calib.observations import Observations
-from o3dface.calib.stage import MIN_VIEW_INLIERS, describe_unfitted, unfitted_views, without_views
+from o3dface.calib.simulate import SceneParams, make_scene
+from o3dface.calib.stage import (MIN_VIEW_INLIERS, calibrate_every_view, calibrate_tracks, describe_unfitted,
+                                 unfitted_views, without_views)
 from o3dface.errors import DegenerateInputError
+from o3dface.features.points import Tracks
 from o3dface.io import Features
 
 
@@ -41,3 +45,30 @@ def test_leaving_views_out_drops_their_clicks_and_labels_seen_once_and_refuses_u
                                            "not determined; the other views calibrated again"]
     with pytest.raises(DegenerateInputError, match="c.png, d.png.*2 view"):
         without_views(photos, clicks, {"c.png": "", "d.png": ""})
+
+
+def test_a_view_the_projective_reconstruction_cannot_place_is_left_out_and_the_rest_calibrated():
+    scene = make_scene(SceneParams(noise_px=0.2), seed=1)
+    obs, size = scene.observations, SceneParams().image_size
+    names = [f"v{i}.png" for i in range(len(scene.R))]
+    in_last = np.flatnonzero(obs.view == len(names) - 1)
+    kept = np.ones(len(obs.view), bool)
+    kept[in_last[5:]] = False  # the last view keeps 5 sightings: too few to resect it
+
+    def track(photos, clicks):
+        index = [names.index(name) for name in photos]
+        mine = kept & np.isin(obs.view, index)
+        view = np.searchsorted(index, obs.view[mine])
+        return Tracks(view, obs.track[mine], obs.xy[mine], [None] * obs.n_tracks, list(photos))
+
+    def calibrate(photos, clicks, tracks):
+        return calibrate_tracks(tracks, size, CalibrationParams())
+
+    photos = {name: np.zeros((2, 2, 3), np.uint8) for name in names}
+    clicks = Features(size, {"nose_tip": {name: np.zeros(2) for name in names}})
+    said = []
+    photos, _, tracks, calibration, left_out = calibrate_every_view(photos, clicks, track, calibrate, said.append)
+    assert sorted(photos) == names[:-1] and tracks.views == names[:-1]
+    assert left_out == [line.removeprefix("warning: ") for line in said]
+    assert left_out[0].startswith(f"{names[-1]} left out: it shares fewer than 6 reconstructed points")
+    assert abs(calibration.K[0, 0] / scene.K[0, 0] - 1) < 0.01

@@ -16,7 +16,7 @@ import scipy.linalg
 from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix
 
-from ..errors import DegenerateInputError
+from ..errors import DegenerateInputError, UnplacedViewError
 from .observations import Observations
 
 
@@ -75,8 +75,7 @@ def reconstruct_projective(obs: Observations, unit_px: float,
         view = _next_view(obs, P, X)
         seen = (obs.view == view) & np.isfinite(X[obs.track, 0])
         if seen.sum() < 6:
-            raise DegenerateInputError(f"view {view}", "shares fewer than 6 reconstructed points "
-                                                        "with the other views")
+            raise UnplacedViewError(int(view), "shares fewer than 6 reconstructed points with the other views")
         P[view] = resect(X[obs.track[seen]], obs.xy[seen], params.ransac_px / unit_px, params.seed)
         X = triangulate(P, obs.select(np.isfinite(P[obs.view, 0, 0])), obs.n_tracks)
     X, inliers = triangulate_robust(P, obs, params.outlier_px / unit_px)

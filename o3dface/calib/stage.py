@@ -12,7 +12,7 @@ import numpy as np
 
 from ..features.points import Tracks
 from ..features.tracking import BASE_SIZE_PX
-from ..errors import DegenerateInputError
+from ..errors import DegenerateInputError, UnplacedViewError
 from ..io import Cameras, Features, View, exif_focal_px
 from .calibrate import Calibration, CalibrationParams, calibrate
 from .projective import homography_parallax
@@ -124,7 +124,10 @@ def calibrate_every_view(photos: dict, clicks: Features, track: Callable, calibr
                          say: Callable[[str], None]) -> tuple[dict, Features, Tracks, Calibration, list[str]]:
     """`track(photos, clicks) -> Tracks` and `calibrate_views(photos, clicks, tracks) ->
     Calibration`, again without the views that repeat the one before them
-    (`repeated_views`) and then without those whose cameras the calibration did not
+    (`repeated_views`), then without one the projective reconstruction cannot place
+    among the others (`UnplacedViewError`: ict:105 without clicks, its last view's
+    landmarks found 45-160 px off, shared 55 sightings with its neighbour and stopped the
+    whole calibration), then without those whose cameras the calibration did not
     determine (`unfitted_views`), each said as a warning, until every view is calibrated:
     (photos, clicks, tracks, calibration, the warnings)."""
     left_out = []
@@ -134,8 +137,11 @@ def calibrate_every_view(photos: dict, clicks: Features, track: Callable, calibr
         if dropped:
             lines = [f"{view} left out: it {why}; the other views calibrated" for view, why in dropped.items()]
         else:
-            calibration = calibrate_views(photos, clicks, tracks)
-            dropped = unfitted_views(calibration, tracks)
+            try:
+                calibration = calibrate_views(photos, clicks, tracks)
+                dropped = unfitted_views(calibration, tracks)
+            except UnplacedViewError as error:
+                dropped = {tracks.views[error.view]: f"it {error.problem}"}
             if not dropped:
                 return photos, clicks, tracks, calibration, left_out
             lines = describe_unfitted(dropped)
