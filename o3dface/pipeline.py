@@ -102,9 +102,9 @@ def reconstruct(images, features, generic: str | None = None, *,
         say(describe_exif(params.calibration))
     clicks = features if isinstance(features, Features) else read_features(
         features, image_size=_size(photos), views=list(photos))
-    _check_labels(clicks, features)
     source = features if not isinstance(features, Features) else (
         "the landmarks found in the photographs" if clicks.detected() else "features")
+    _check_labels(clicks, source)
     check_s1(clicks, source)
     unseen = sorted(set(photos) - set(clicks.views()))
     if unseen:  # no face found there: nothing could place its camera
@@ -179,12 +179,16 @@ def _describe_tracks(tracks, image_size: tuple) -> str:
 
 
 def _check_labels(clicks: Features, source) -> None:
-    """The deformation needs every band-boundary label (eye corners, nose tip, mouth corners)."""
+    """The deformation needs every band-boundary label (eye corners, nose tip, mouth corners);
+    where the detector found them in no view (every photograph turned away from them), say
+    how to get them."""
     needed = [label for labels in BAND_BOUNDARIES.values() for label in labels]
     missing = [label for label in needed if label not in clicks.points]
     if missing:
-        raise InputError(source if not isinstance(source, Features) else "features",
-                         f"too few labels: {', '.join(missing)} missing (needed: {', '.join(needed)})")
+        advice = ("; the face detector found them in no view: add a photograph facing the camera, or click them "
+                  "(features.json)" if clicks.detected() else "")
+        raise InputError(source, f"too few labels: {', '.join(missing)} missing (needed: {', '.join(needed)})"
+                                 + advice)
 
 
 def _size(photos: dict[str, np.ndarray]) -> tuple[int, int]:

@@ -7,6 +7,7 @@ import open3d as o3d
 import pytest
 
 from o3dface.capture.synth import SynthParams, load_subject, make_dataset
+from o3dface.errors import InputError
 from o3dface.evaluation.scan import EvaluationParams, evaluate
 from o3dface.io import Features, read_cameras, read_features, read_image, read_landmarks, read_mesh
 from o3dface.pipeline import ReconstructParams, reconstruct, write_outputs
@@ -236,3 +237,18 @@ def test_a_view_whose_camera_the_calibration_does_not_determine_is_left_out(run,
     assert sorted(result.cameras.views) == sorted(v for v in seen[0] if v != "view_08.png")
     assert any(m.startswith("warning: view_08.png left out: 3 of its 900 sightings") for m in messages)
     assert result.report["warnings"][0].startswith("view_08.png left out")
+
+
+@pytest.mark.parametrize("source, named, advice", [
+    (None, "features", False),
+    ({"detector": "mediapipe.face_mesh", "version": "0.10.14"}, "the landmarks found in the photographs", True)])
+def test_labels_the_deformation_needs_and_lacks_are_named_with_where_they_came_from(source, named, advice):
+    photos = {f"v{i}.png": np.zeros((64, 64, 3), np.uint8) for i in range(3)}
+    points = {label: {name: np.array([10.0 + i, 20.0]) for name in photos}
+              for i, label in enumerate(("right_eye_outer", "left_eye_inner", "left_eye_outer", "nose_tip",
+                                         "mouth_left"))}
+    with pytest.raises(InputError) as refused:
+        reconstruct(photos, Features((64, 64), points, source), progress=lambda message: None)
+    assert refused.value.source == named
+    assert "right_eye_inner, mouth_right missing" in refused.value.problem
+    assert ("add a photograph facing the camera" in refused.value.problem) == advice
