@@ -3,6 +3,7 @@
     import o3dface
     result = o3dface.reconstruct("photos/", "photos/features.json", generic="dense")
 """
+import importlib
 import importlib.util
 import sys
 import types
@@ -21,15 +22,9 @@ def _defer_open3d_plotting() -> None:
     deferred = types.ModuleType(_PLOTTING)
 
     def real():
-        module = sys.modules.get(_PLOTTING)
-        if module is deferred:
-            spec = importlib.util.find_spec("open3d.visualization")
-            path = spec.submodule_search_locations[0] + "/draw_plotly.py"
-            spec = importlib.util.spec_from_file_location(_PLOTTING, path)
-            module = importlib.util.module_from_spec(spec)
-            sys.modules[_PLOTTING] = module
-            spec.loader.exec_module(module)
-        return module
+        if sys.modules.get(_PLOTTING) is deferred:
+            del sys.modules[_PLOTTING]
+        return importlib.import_module(_PLOTTING)
 
     def on_first_use(name: str):
         if name.startswith("__"):  # what the import system and tools look up on modules

@@ -130,13 +130,13 @@ def make_dataset(subject: Subject, out_dir: str | Path, params: SynthParams = Sy
     out, capture, protect = Path(out_dir), params.capture, subject.sources
     rng = np.random.default_rng(params.seed)
     noise = rng.normal(0.0, params.noise_px, size=(params.views, len(LABELS), 2))
-    room_rng, person_rng, shot_rng, click_rng = np.random.default_rng([params.seed, 1]).spawn(4)
+    # the expressions draw from a stream of their own: a capture with and without them
+    # turns, sways and is lit the same way, so that what they cost is measured alone
+    room_rng, person_rng, shot_rng, click_rng, expression_rng = np.random.default_rng([params.seed, 1]).spawn(5)
     names = view_names(params, click_rng)
     prepare_output_folder(out, names)
     subject = with_texture_scale(subject, capture.texture_scale)
-    # the expressions draw from a stream of their own: a capture with and without them
-    # turns, sways and is lit the same way, so that what they cost is measured alone
-    weights = _expressions(subject, capture, params.views, np.random.default_rng([params.seed, 2]))
+    weights = _expressions(subject, capture, params.views, expression_rng)
     yaws = _view_yaws(params)
     reference = int(np.argmin(np.abs(yaws)))
     scan, landmarks = _shape_truth(subject, None if weights is None else weights[reference])
