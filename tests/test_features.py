@@ -145,6 +145,15 @@ def test_followed_tracks_span_more_views_and_reproject_closer_than_matched_ones(
     assert medians[0] < 0.3 and medians[0] < medians[1]
 
 
+def test_the_turning_order_is_found_once_for_both_stages(sample, monkeypatch):
+    import o3dface.features.points as points
+    images, features, *_ = sample
+    orders, found = [], points.turning_order
+    monkeypatch.setattr(points, "turning_order", lambda *args: orders.append(found(*args)) or orders[-1])
+    tracks = build_tracks(images, features, TrackParams(s2="match"))
+    assert len(orders) == 1 and tracks.views == orders[0] == sorted(images)
+
+
 def test_tracking_recovers_a_known_affine_motion():
     """View b is view a under a known affine map (a foreshortening and a sub-pixel shift):
     every followed corner must land on its image under that map."""

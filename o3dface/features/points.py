@@ -203,10 +203,11 @@ def build_tracks(images: dict, features: Features, params: TrackParams = TrackPa
     S2; `Tracks.report` holds the counts per stage and timings."""
     params.check()
     clock = time.perf_counter()
-    s1, clicks = refine_clicks_report(images, features, params=params.clicks)
+    names, grey = check_inputs(images, features)  # the turning order, found once for both stages
+    s1, clicks = _refined(names, grey, features, params.clicks)
     timings = {"s1": time.perf_counter() - clock}
-    follow = follow_points_report if params.s2 == "track" else match_points_report
-    s2, s2_report = follow(images, s1, params=params.tracking if params.s2 == "track" else params.matches)
+    follow = _followed if params.s2 == "track" else _matched
+    s2, s2_report = follow(names, grey, s1, params.tracking if params.s2 == "track" else params.matches)
     timings["s2"] = time.perf_counter() - clock - timings["s1"]
     labels = sorted(s1.points)
     sightings = [(s2.views.index(v), i, xy) for i, label in enumerate(labels)
@@ -225,8 +226,11 @@ def refine_clicks(images: dict, features: Features, *, params: ClickParams = Cli
 
 def refine_clicks_report(images: dict, features: Features, *,
                          params: ClickParams = ClickParams()) -> tuple[Features, ClickReport]:
+    return _refined(*check_inputs(images, features), features, params)
+
+
+def _refined(names: list, grey: dict, features: Features, params: ClickParams) -> tuple[Features, ClickReport]:
     params.check()
-    names, grey = check_inputs(images, features)
     scale = max(features.size) / BASE_SIZE_PX
     patch, search = _odd(params.patch_px * scale), params.search_px
     points, moved, low = {}, [], []
@@ -248,7 +252,10 @@ def refine_clicks_report(images: dict, features: Features, *,
 
 def follow_points_report(images: dict, s1: Features, *,
                          params: TrackingParams = TrackingParams()) -> tuple[Tracks, TrackingReport]:
-    names, grey = check_inputs(images, s1)
+    return _followed(*check_inputs(images, s1), s1, params)
+
+
+def _followed(names: list, grey: dict, s1: Features, params: TrackingParams) -> tuple[Tracks, TrackingReport]:
     positions, report = track_points([grey[n] for n in names], clicks_by_view(s1, names), params)
     track, view = np.nonzero(np.isfinite(positions[:, :, 0]))
     tracks = Tracks(view.astype(np.int64), track.astype(np.int64), positions[track, view],
@@ -263,8 +270,11 @@ def match_points(images: dict, s1: Features, *, params: MatchParams = MatchParam
 
 def match_points_report(images: dict, s1: Features, *,
                         params: MatchParams = MatchParams()) -> tuple[Tracks, MatchReport]:
+    return _matched(*check_inputs(images, s1), s1, params)
+
+
+def _matched(names: list, grey: dict, s1: Features, params: MatchParams) -> tuple[Tracks, MatchReport]:
     params.check()
-    names, grey = check_inputs(images, s1)
     scale = max(s1.size) / BASE_SIZE_PX
     grey = equalised([grey[n] for n in names], params.clahe)
     s1_xy = clicks_by_view(s1, names)
