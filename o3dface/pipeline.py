@@ -15,7 +15,7 @@ import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Collection
 
 import numpy as np
 import open3d as o3d
@@ -139,8 +139,9 @@ def reconstruct(images, features, generic: str | None = None, *,
     if "nose_tip" not in clicks.detected() or placed or tip_warnings:  # a detected tip only once on the S2 points
         check_s1_in_3d(s1, source, bool(clicks.detected()))
     deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px, params.min_s2_angle_deg,
-                                   params.labelled, params.mouth_interior),
-                   lambda: _deform(generic_head, s1, s2, params.deform, params.mouth_interior), _describe_deformation)
+                                   params.labelled, params.mouth_interior, tuple(clicks.detected())),
+                   lambda: _deform(generic_head, s1, s2, params.deform, params.mouth_interior, clicks.detected()),
+                   _describe_deformation)
     vertices, triangles, deform_report, mouth = deformed
     mesh = make_mesh(vertices, triangles)
     textured, texture_report = run("texture", (params.texture,),
@@ -259,8 +260,8 @@ def triangulation_angles(points: np.ndarray, R: np.ndarray, t: np.ndarray, sight
     return angles
 
 
-def _deform(generic, s1, s2, params, mouth_interior: bool):
-    mesh, report = deform(generic, s1, s2, params=params)
+def _deform(generic, s1, s2, params, mouth_interior: bool, detected: Collection[str]):
+    mesh, report = deform(generic, s1, s2, params=params, free_labels=detected)
     mouth = None
     if mouth_interior:
         vertices = np.asarray(mesh.vertices)

@@ -1,6 +1,7 @@
 """The five deformation steps chained (o3dface/filters/deform.py): frame independence, accuracy on
 known targets (points sampled from them with noise), mesh quality and input checks."""
 import numpy as np
+import open3d as o3d
 import pytest
 
 from o3dface.capture.synth import load_subject
@@ -56,6 +57,31 @@ def test_labelled_vertices_land_on_s1_in_its_frame(sample):
         assert np.linalg.norm(vertices[index] - s1[label]) < 1e-9 * scale
     head = report.head_frame.inverse().apply(np.array([s1["nose_tip"], s1["chin"]]))
     assert head[0, 2] > head[1, 2] and head[0, 1] > head[1, 1]   # head frame: nose ahead of, above the chin
+
+
+def test_a_free_label_s_vertex_is_drawn_onto_s2_where_a_held_one_stays_on_its_point(sample):
+    """Chin and mouth corners put in front of the face, as a face detector's points can
+    be: held, their vertices stay on those points; freed, S2 (sampled on the scan) draws
+    them back onto the face."""
+    generic = load_generic("coarse")
+    front = demo.front_surface(sample.scan)
+    s1, s2, frame = demo.sample_inputs(sample, front, 1500, seed=4)
+    moved = ("chin", "mouth_left", "mouth_right")
+    centre = np.asarray(sample.scan.vertices).mean(axis=0)
+    offset = 0.02 * np.ptp(np.asarray(sample.scan.vertices), axis=0).max()
+    for label in moved:
+        at = frame.inverse().apply(s1[label][None])[0]
+        s1[label] = frame.apply((at + offset * (at - centre) / np.linalg.norm(at - centre))[None])[0]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(front))
+
+    def off_the_face(free_labels):
+        mesh, report = deform(generic, s1, s2, free_labels=free_labels)
+        at = frame.inverse().apply(np.asarray(mesh.vertices)[[report.labels[label] for label in moved]])
+        return scene.compute_distance(o3d.core.Tensor(at, o3d.core.float32)).numpy() / offset
+
+    held, free = off_the_face(()), off_the_face(moved)
+    assert (free < 0.6 * held).all() and free.mean() < 0.4 * held.mean()
 
 
 def test_sample_scan_face_rms_meets_the_bound_and_beats_rigid_scaling(dense, sample, sample_trial):

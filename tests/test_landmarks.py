@@ -386,4 +386,8 @@ def test_without_clicks_the_nose_tip_is_placed_on_the_face_nearer_the_truth(rend
     error = lambda x: np.linalg.norm(to_truth.apply(x[None])[0] - tip) / true_tip.head_height
     assert moved > 0 and error(result.s1["nose_tip"]) < 0.02
     assert error(result.s1["nose_tip"]) < error(triangulated)
+    # the detected labels' vertices are left to S2 after the springs: some move off their points
+    assert sorted(result.report["deformation"]["free_labels"]) == sorted(detected.points)
+    off = [np.linalg.norm(result.landmarks[label] - result.s1[label]) for label in result.s1]
+    assert max(off) > 1e-3 * np.ptp(np.array(list(result.s1.values())), axis=0).max()
 

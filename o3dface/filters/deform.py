@@ -8,7 +8,8 @@ bands are horizontal and the extents run along the head's axes. There the filter
 in order: global scaling -> local scaling (4 bands) -> coarse springs (S1 as handles) ->
 smooth fit (the whole mesh bent towards S2 as soft constraints; S2's outliers set aside) ->
 fine deformation (S2: move, insert with the modified Delaunay cavity, or reject) ->
-mesh improvement (the labelled vertices kept fixed). The result is mapped back into the
+mesh improvement (the labelled vertices kept fixed; in the smooth fit and the fine
+deformation too, but for the labels given as `free_labels`). The result is mapped back into the
 frame of S1; the report keeps that head-frame similarity (the texture stage needs the
 head's axes) and every filter's report.
 """
@@ -16,7 +17,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Mapping
+from typing import Collection, Mapping
 
 import numpy as np
 import open3d as o3d
@@ -59,9 +60,11 @@ class DeformParams:
 class DeformReport:
     """What each step did. head_frame maps head-frame coordinates (Y up, +Z out of the
     face, generic-head units) into the frame of S1, the output's frame; `labels` gives
-    the output vertex of each label; `seconds` per step and in total."""
+    the output vertex of each label, `free_labels` those whose vertices S2 could move;
+    `seconds` per step and in total."""
     head_frame: Similarity
     labels: dict[str, int]
+    free_labels: list[str]
     global_scale: ScaleReport
     local_scale: ScaleReport | None
     springs: SpringReport
@@ -74,7 +77,7 @@ class DeformReport:
         """The counts and quality a log or report.json shows."""
         c, q0, q1 = self.cavity, self.global_scale.quality_before, self.improve.quality_after
         outliers = 0 if self.smooth is None else self.smooth.n_outliers
-        return {"head_frame": self.head_frame.as_dict(),
+        return {"head_frame": self.head_frame.as_dict(), "free_labels": self.free_labels,
                 "s2": {"points": c.n_points + outliers, "outliers": outliers, "moved": c.moved, "inserted": c.inserted,
                        "face_splits": c.face_splits, "rejected_far": c.rejected_far,
                        "rejected_curvature": c.rejected_curvature,
@@ -86,13 +89,25 @@ class DeformReport:
 
 
 def deform(generic: GenericHead, s1: Mapping[str, np.ndarray], s2: np.ndarray, *,
-           params: DeformParams = DeformParams()) -> tuple[o3d.geometry.TriangleMesh, DeformReport]:
+           params: DeformParams = DeformParams(), free_labels: Collection[str] = ()
+           ) -> tuple[o3d.geometry.TriangleMesh, DeformReport]:
     """Deform `generic` onto S1 (label -> (3,) point) and S2 ((n, 3) points), both in
     one frame of any pose and scale. Returns the deformed mesh in that frame and the
-    DeformReport. The generic head is not modified."""
+    DeformReport. The generic head is not modified.
+
+    free_labels: S1 labels whose vertices S2 may move once the springs have put them on
+    S1 (the others stay there): a face detector's points, which lie 2-50 px from the
+    labels' definition where clicks lie within a pixel or two. Measured without clicks
+    (9 views, ±40°, 1024², face RMS aligned by the cameras), held -> free: 22 heads plain
+    (the sample, ict:2, 3, 100-119 but 103, refused), median 0.0052 -> 0.0050, 13 better
+    (ict:116 0.0067 -> 0.0058, ict:110 0.0068 -> 0.0061, ict:2 0.0040 -> 0.0036), 3 worse
+    (ict:118 0.0073 -> 0.0076, the sample and ict:113 by 0.0001); 8 under the photo preset
+    blinking, 6 better by 0.0001-0.0003, none worse; talking, no change. Clicked labels
+    freed did no better (ict:101 0.0072 -> 0.0075, the others within 0.0001)."""
     start = time.perf_counter()
     names, s1_points, s2 = _check_inputs(generic, s1, s2)
     index = np.array([generic.labels[name] for name in names], dtype=np.int64)
+    held = np.array([generic.labels[name] for name in names if name not in free_labels], dtype=np.int64)
     head_frame = fit_similarity(np.asarray(generic.mesh.vertices)[index], s1_points)
     to_head = head_frame.inverse()
     s1_head = dict(zip(names, to_head.apply(s1_points)))
@@ -106,18 +121,18 @@ def deform(generic: GenericHead, s1: Mapping[str, np.ndarray], s2: np.ndarray, *
                                  to_head.apply(s1_points), params=params.springs)
     s2_head, smooth_report = to_head.apply(s2), None
     if params.smooth is not None:
-        mesh, smooth_report = _timed(seconds, "smooth", smooth_fit, mesh, s2_head, fixed=index,
+        mesh, smooth_report = _timed(seconds, "smooth", smooth_fit, mesh, s2_head, fixed=held,
                                      params=params.smooth)
         s2_head = s2_head[smooth_report.inliers]
     mesh, cavity_report = _timed(seconds, "cavity", insert_points, mesh, s2_head,
-                                 params=params.cavity, fixed=index)
+                                 params=params.cavity, fixed=held)
     mesh, improve_report = _timed(seconds, "improve", improve_mesh, mesh, params=params.improve,
                                   fixed=index)
     labels = {name: int(improve_report.vertex_map[i]) for name, i in zip(names, index)}
     vertices, triangles = mesh_arrays(mesh)
     seconds["total"] = time.perf_counter() - start
     return make_mesh(head_frame.apply(vertices), triangles), DeformReport(
-        head_frame, labels, global_report, local_report, spring_report, smooth_report, cavity_report,
+        head_frame, labels, [name for name in names if name in free_labels], global_report, local_report, spring_report, smooth_report, cavity_report,
         improve_report, seconds)
 
 
