@@ -109,5 +109,7 @@ def test_views_that_do_not_overlap_are_refused(capsys, dataset, tmp_path):
     assert main(["reconstruct", str(photos), "--out", str(tmp_path / "out")]) == 2
     *progress, error = capsys.readouterr().err.strip().splitlines()
     assert all(line.startswith("[") for line in progress), "only progress lines before the error"
-    assert error.startswith("o3dface: error: ") and "points" in error and "Traceback" not in error
+    # refused for too few points shared, or for too few views left once those unplaced go
+    assert error.startswith("o3dface: error: ") and "Traceback" not in error
+    assert "points" in error or "self-calibration needs at least 3" in error
     assert not list((tmp_path / "out").glob("head*")), "no model may be written"
