@@ -138,9 +138,10 @@ def reconstruct(images, features, generic: str | None = None, *,
     warnings = warnings + tip_warnings
     if "nose_tip" not in clicks.detected() or placed or tip_warnings:  # a detected tip only once on the S2 points
         check_s1_in_3d(s1, source, bool(clicks.detected()))
+    detected = tuple(clicks.detected())  # their vertices left to S2 (`deform(free_labels=)`)
     deformed = run("deformation", (params.generic, params.deform, params.max_point_error_px, params.min_s2_angle_deg,
-                                   params.labelled, params.mouth_interior, tuple(clicks.detected())),
-                   lambda: _deform(generic_head, s1, s2, params.deform, params.mouth_interior, clicks.detected()),
+                                   params.labelled, params.mouth_interior, detected),
+                   lambda: _deform(generic_head, s1, s2, params.deform, params.mouth_interior, detected),
                    _describe_deformation)
     vertices, triangles, deform_report, mouth = deformed
     mesh = make_mesh(vertices, triangles)

@@ -107,7 +107,8 @@ def deform(generic: GenericHead, s1: Mapping[str, np.ndarray], s2: np.ndarray, *
     start = time.perf_counter()
     names, s1_points, s2 = _check_inputs(generic, s1, s2)
     index = np.array([generic.labels[name] for name in names], dtype=np.int64)
-    held = np.array([generic.labels[name] for name in names if name not in free_labels], dtype=np.int64)
+    free = np.array([name in free_labels for name in names], bool)
+    held = index[~free]
     head_frame = fit_similarity(np.asarray(generic.mesh.vertices)[index], s1_points)
     to_head = head_frame.inverse()
     s1_head = dict(zip(names, to_head.apply(s1_points)))
@@ -132,8 +133,8 @@ def deform(generic: GenericHead, s1: Mapping[str, np.ndarray], s2: np.ndarray, *
     vertices, triangles = mesh_arrays(mesh)
     seconds["total"] = time.perf_counter() - start
     return make_mesh(head_frame.apply(vertices), triangles), DeformReport(
-        head_frame, labels, [name for name in names if name in free_labels], global_report, local_report, spring_report, smooth_report, cavity_report,
-        improve_report, seconds)
+        head_frame, labels, [name for name, loose in zip(names, free) if loose], global_report, local_report,
+        spring_report, smooth_report, cavity_report, improve_report, seconds)
 
 
 def _timed(seconds: dict, step: str, function, *args, **kwargs):
